@@ -1,0 +1,55 @@
+# hgcrn-jax: every target installs what it needs into .venv first.
+PY ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+DATA ?= data/sim
+PROC ?= data/processed
+PRESET ?= tiny
+RUN ?= runs/default
+SIM_ARGS ?=
+PREP_ARGS ?=
+TRAIN_ARGS ?=
+export PYTHONUNBUFFERED := 1
+
+.PHONY: install data preprocess train eval test lint bench bench-preprocess clean
+
+install: $(STAMP)
+
+$(STAMP): pyproject.toml
+	$(PY) -m venv $(VENV)
+	$(BIN)/python -m pip install -q --upgrade pip
+	$(BIN)/python -m pip install -q -e '.[sim,dev]'
+	touch $@
+
+# The embedded dataset (SUMO on real road networks, AV2 format).
+data: $(DATA)/test/manifest.json
+$(DATA)/test/manifest.json: | $(STAMP)
+	$(BIN)/python -m data_prep.simulate --out $(DATA) $(SIM_ARGS)
+
+# Padded graph shards for every split.
+preprocess: $(PROC)/$(PRESET)/test/manifest.json
+$(PROC)/$(PRESET)/test/manifest.json: $(DATA)/test/manifest.json | $(STAMP)
+	$(BIN)/python -m data_prep.preprocess --data $(DATA) --out $(PROC)/$(PRESET) --preset $(PRESET) $(PREP_ARGS)
+
+train: $(PROC)/$(PRESET)/test/manifest.json | $(STAMP)
+	$(BIN)/python -m hgcrn_jax.train --data $(PROC)/$(PRESET) --preset $(PRESET) --run-dir $(RUN) $(TRAIN_ARGS)
+
+eval: | $(STAMP)
+	$(BIN)/python -m hgcrn_jax.eval --checkpoint $(RUN) --data $(PROC)/$(PRESET)/test
+
+test: $(STAMP)
+	$(BIN)/python -m pytest -q
+
+lint: $(STAMP)
+	$(BIN)/ruff check src data_prep experiments tests
+	$(BIN)/ruff format --check src data_prep experiments tests
+
+bench-preprocess: $(DATA)/test/manifest.json | $(STAMP)
+	$(BIN)/python -m experiments.bench_preprocess --data $(DATA)
+
+bench: bench-preprocess
+	$(BIN)/python -m experiments.bench_model
+
+clean:
+	rm -rf $(PROC) runs bench_results

@@ -1,0 +1,205 @@
+"""Make the embedded dataset: SUMO traffic on real road networks, written as AV2 scenarios.
+
+    python -m data_prep.simulate --out data/sim [--train N --val N --test N] [--workers 2]
+
+Splits come from different simulation seeds; the test split uses a road network (city)
+that train and val never see. Each run (network, seed) is recorded under
+``<split>/.runs/`` once its scenarios are written, so a rerun continues where it stopped.
+A manifest per split records networks, seeds, SUMO version, counts, skipped runs and
+scenarios with reasons, and the map data attribution.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict
+from pathlib import Path
+
+from tqdm import tqdm
+
+from hgcrn_jax.errors import InputError
+from hgcrn_jax.fsutil import write_json_atomic
+from hgcrn_jax.io.av2 import write_scenario_dir
+from hgcrn_jax.sim.catalog import NETWORKS, SPLIT_NETWORKS, SPLIT_SEED_BASE
+from hgcrn_jax.sim.run import RunResult, simulate
+from hgcrn_jax.sim.scenarios import WindowConfig
+from hgcrn_jax.sim.traffic import prepare_network, sumo_version
+
+MAX_FAILED_RUNS = 4
+DEFAULT_COUNTS = {"train": 3000, "val": 300, "test": 300}
+
+
+def _run_job(args: tuple[str, int, str, float]) -> RunResult | tuple[str, int, str]:
+    network, seed, work, seconds = args
+    try:
+        return simulate(network, seed, Path(work), seconds)
+    except Exception as err:  # noqa: BLE001 - a failed run is reported and skipped
+        return (network, seed, f"{type(err).__name__}: {err}")
+
+
+def make_split(
+    split: str,
+    count: int,
+    out: Path,
+    work: Path,
+    seconds: float,
+    workers: int,
+    seed: int,
+    pool: ProcessPoolExecutor | None,
+) -> dict:
+    """Write ``count`` scenarios of ``split`` under ``out/split``; return its manifest."""
+    split_dir = out / split
+    runs_dir = split_dir / ".runs"
+    runs_dir.mkdir(parents=True, exist_ok=True)
+    nets = SPLIT_NETWORKS[split]
+    per_net_cap = math.ceil(count / len(nets))
+    per_net = dict.fromkeys(nets, 0)
+    runs: list[dict] = []
+    skipped: list[dict] = []
+    written = 0
+    k = 0
+    failures = 0
+    bar = tqdm(total=count, desc=f"simulate {split}", unit="scen", file=sys.stderr, disable=None)
+
+    def plan(i: int) -> tuple[str, int]:
+        return nets[i % len(nets)], SPLIT_SEED_BASE[split] + 1000 * seed + i
+
+    while written < count:
+        batch = []
+        while len(batch) < max(1, workers):
+            net, s = plan(k)
+            k += 1
+            if per_net[net] >= per_net_cap:
+                if all(per_net[n] >= per_net_cap for n in nets):
+                    break
+                continue
+            batch.append((net, s))
+        if not batch:
+            break
+        done, todo = {}, []
+        for net, s in batch:
+            marker = runs_dir / f"{net}-{s}.json"
+            if marker.exists():
+                rec = json.loads(marker.read_text())
+                if all((split_dir / sid).is_dir() for sid in rec["scenario_ids"]):
+                    done[(net, s)] = rec
+                    continue
+            todo.append((net, s, str(work / split), seconds))
+        results = pool.map(_run_job, todo) if pool else map(_run_job, todo)
+        fresh = {(job[0], job[1]): r for job, r in zip(todo, results)}
+        for net, s in batch:
+            if (net, s) in done:
+                rec = done[(net, s)]
+            else:
+                res = fresh[(net, s)]
+                if isinstance(res, tuple):
+                    skipped.append({"run": f"{net}-{s}", "reason": res[2]})
+                    tqdm.write(f"skipped run {net} seed {s}: {res[2]}", file=sys.stderr)
+                    failures += 1
+                    continue
+                failures = 0
+                rec = _write_run(
+                    res, split_dir, min(per_net_cap - per_net[net], count - written), skipped
+                )
+                write_json_atomic(runs_dir / f"{net}-{s}.json", rec)
+            take = rec["scenario_ids"][: max(0, count - written)]
+            per_net[net] += len(take)
+            written += len(take)
+            bar.update(len(take))
+            runs.append({"network": net, "seed": s, "scenarios": len(take), "stats": rec["stats"]})
+        if failures >= MAX_FAILED_RUNS:
+            tqdm.write(f"{split}: {failures} runs failed in a row, giving up", file=sys.stderr)
+            break
+    bar.close()
+    return {
+        "split": split,
+        "count": written,
+        "requested": count,
+        "networks": {n: asdict_net(n) for n in nets},
+        "scenarios_per_network": per_net,
+        "runs": runs,
+        "skipped": skipped,
+        "sumo_version": sumo_version(),
+        "sim_seconds_per_run": seconds,
+        "window": asdict(WindowConfig()),
+    }
+
+
+def asdict_net(name: str) -> dict:
+    n = NETWORKS[name]
+    return {
+        "file": f"sumo/tools/game/{n.relpath}",
+        "city": n.city,
+        "description": n.description,
+        "attribution": n.attribution,
+        "demand_periods_s": n.demand.periods,
+    }
+
+
+def _write_run(res: RunResult, split_dir: Path, cap: int, skipped: list[dict]) -> dict:
+    ids, sources = [], []
+    for sim in res.scenarios:
+        if len(ids) >= cap:
+            break
+        sid = sim.scenario.scenario_id
+        try:
+            sim.scenario.validate(sid)
+            sim.lane_map.validate(sid)
+        except InputError as err:
+            skipped.append({"scenario": sid, "reason": str(err)})
+            continue
+        write_scenario_dir(sim.scenario, sim.lane_map, split_dir)
+        ids.append(sid)
+        sources.append({"scenario_id": sid, **sim.source})
+    return {"scenario_ids": ids, "sources": sources, "stats": res.stats}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--out", type=Path, default=Path("data/sim"), help="dataset root")
+    for split, n in DEFAULT_COUNTS.items():
+        ap.add_argument(f"--{split}", type=int, default=n, help=f"{split} scenarios ({n})")
+    ap.add_argument(
+        "--sim-seconds",
+        type=float,
+        default=300.0,
+        help="simulated seconds per run after the warm-up (300)",
+    )
+    ap.add_argument("--workers", type=int, default=2, help="parallel SUMO runs (2)")
+    ap.add_argument("--seed", type=int, default=0, help="dataset seed (0)")
+    args = ap.parse_args(argv)
+
+    out = args.out
+    work = out / ".work"
+    t0 = time.time()
+    for name in {n for nets in SPLIT_NETWORKS.values() for n in nets}:
+        prepare_network(NETWORKS[name].path(), work / "networks" / f"{name}.net.xml")
+    pool = ProcessPoolExecutor(args.workers) if args.workers > 1 else None
+    try:
+        for split in ("train", "val", "test"):
+            count = getattr(args, split)
+            if count <= 0:
+                continue
+            manifest = make_split(
+                split, count, out, work, args.sim_seconds, args.workers, args.seed, pool
+            )
+            manifest["seconds"] = round(time.time() - t0, 1)
+            write_json_atomic(out / split / "manifest.json", manifest)
+            print(
+                f"{split}: {manifest['count']} scenarios, {len(manifest['skipped'])} skipped",
+                file=sys.stderr,
+            )
+    finally:
+        if pool:
+            pool.shutdown()
+    print(f"done in {time.time() - t0:.0f} s -> {out}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,297 @@
+"""Run SUMO on a real road network and turn its floating-car data into clean tracks.
+
+SUMO conventions converted here: a vehicle's position is its front bumper (moved back by
+half its length), its angle is degrees clockwise from north (AV2 heading =
+radians(90 - angle)), and it reports speed, not velocity (velocity = speed along the
+heading). Vehicles that teleport (SUMO removes a stuck vehicle and reinserts it further on,
+seen as a position jump) or whose heading jumps more than a vehicle can turn in 0.1 s are
+removed whole.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import subprocess
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from hgcrn_jax.fsutil import atomic_path
+
+STEP = 0.1  # seconds; SUMO step length and AV2 sampling period
+
+
+@dataclass(frozen=True)
+class AgentClass:
+    """A SUMO vehicle type and how it appears in AV2."""
+
+    name: str
+    vclass: str
+    av2_type: str
+    length: float
+    width: float
+    extra: str = ""  # further vType attributes
+
+
+AGENT_CLASSES: dict[str, AgentClass] = {
+    c.name: c
+    for c in (
+        AgentClass("car", "passenger", "vehicle", 4.6, 1.8, 'sigma="0.5" speedDev="0.1"'),
+        AgentClass("truck", "truck", "vehicle", 9.5, 2.5, 'sigma="0.5" speedDev="0.05"'),
+        AgentClass("bus", "bus", "bus", 12.0, 2.5, 'sigma="0.5"'),
+        AgentClass(
+            "motorcycle", "motorcycle", "motorcyclist", 2.2, 0.9, 'sigma="0.5" speedDev="0.1"'
+        ),
+        AgentClass("bicycle", "bicycle", "cyclist", 1.7, 0.65, 'sigma="0.5" speedDev="0.2"'),
+        AgentClass("pedestrian", "pedestrian", "pedestrian", 0.3, 0.5, ""),
+    )
+}
+VEHICLE_CLASSES = ("car", "truck", "bus", "motorcycle")
+
+
+@dataclass(frozen=True)
+class Demand:
+    """Mean seconds between departures per agent class (randomTrips ``--period``)."""
+
+    periods: dict[str, float]
+    fringe_factor: float = 5.0
+    min_distance: float = 300.0
+
+
+def sumo_home() -> Path:
+    """SUMO_HOME of the ``eclipse-sumo`` wheel (importing ``sumo`` finds it)."""
+    try:
+        import sumo  # type: ignore[import-not-found]
+    except ImportError as err:  # pragma: no cover - depends on the optional extra
+        raise RuntimeError(
+            "eclipse-sumo is not installed: pip install 'hgcrn-jax[sim]' (or `make install`)"
+        ) from err
+    home = Path(sumo.SUMO_HOME)
+    os.environ.setdefault("SUMO_HOME", str(home))
+    return home
+
+
+def sumo_version() -> str:
+    from importlib.metadata import version
+
+    return version("eclipse-sumo")
+
+
+def _run(cmd: list[str], log: Path) -> None:
+    with open(log, "ab") as fh:
+        res = subprocess.run(cmd, stdout=fh, stderr=subprocess.STDOUT, check=False)
+    if res.returncode != 0:
+        tail = log.read_text(errors="replace")[-2000:]
+        raise RuntimeError(
+            f"{Path(cmd[0]).name} failed (exit {res.returncode}); log {log}:\n{tail}"
+        )
+
+
+def prepare_network(src: Path, out: Path) -> Path:
+    """Re-run netconvert on a shipped network to guess opposite-direction lanes."""
+    if out.exists():
+        return out
+    home = sumo_home()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_path(out) as tmp:
+        tmp_net = tmp.with_suffix(".net.xml")
+        _run(
+            [
+                str(home / "bin" / "netconvert"),
+                "-s",
+                str(src),
+                "--opposites.guess",
+                "true",
+                "--no-warnings",
+                "true",
+                "-o",
+                str(tmp_net),
+            ],
+            out.with_suffix(".log"),
+        )
+        os.replace(tmp_net, tmp)
+    return out
+
+
+def write_vtypes(path: Path) -> None:
+    rows = [
+        f'  <vType id="{c.name}" vClass="{c.vclass}" length="{c.length}" '
+        f'width="{c.width}" {c.extra}/>'
+        for c in AGENT_CLASSES.values()
+    ]
+    path.write_text("<additional>\n" + "\n".join(rows) + "\n</additional>\n")
+
+
+def make_demand(net: Path, work: Path, demand: Demand, seed: int, end: float) -> list[Path]:
+    """Random trips per agent class (validated routes), deterministic for the seed."""
+    home = sumo_home()
+    vtypes = work / "vtypes.add.xml"
+    write_vtypes(vtypes)
+    files = []
+    for k, (name, period) in enumerate(sorted(demand.periods.items())):
+        cls = AGENT_CLASSES[name]
+        out = work / f"{name}.rou.xml"
+        cmd = [
+            sys.executable,
+            str(home / "tools" / "randomTrips.py"),
+            "-n",
+            str(net),
+            "-o",
+            str(work / f"{name}.trips.xml"),
+            "-r",
+            str(out),
+            "-b",
+            "0",
+            "-e",
+            str(end),
+            "-p",
+            str(period),
+            "--seed",
+            str(seed * 101 + k),
+            "--prefix",
+            f"{name}_",
+            "--fringe-factor",
+            str(demand.fringe_factor),
+            "--min-distance",
+            str(demand.min_distance if name != "pedestrian" else 100.0),
+            "--validate",
+        ]
+        if name == "pedestrian":
+            cmd += ["--pedestrians"]
+        else:
+            cmd += [
+                "--vclass",
+                cls.vclass,
+                "--trip-attributes",
+                f'type="{name}" departLane="best"',
+                "--additional-file",
+                str(vtypes),
+            ]
+        _run(cmd, work / "demand.log")
+        if out.exists():
+            # the route file repeats the vTypes; sumo loads them once from vtypes.add.xml
+            out.write_text(re.sub(r"\s*<vType[^>]*/>", "", out.read_text()))
+            files.append(out)
+    return files
+
+
+def run_sumo(net: Path, routes: list[Path], work: Path, seed: int, end: float) -> Path:
+    """Simulate at a 0.1 s step; return the FCD CSV (one row per agent and step)."""
+    home = sumo_home()
+    fcd = work / "fcd.csv"
+    cmd = [
+        str(home / "bin" / "sumo"),
+        "-n",
+        str(net),
+        "-a",
+        str(work / "vtypes.add.xml"),
+        "-r",
+        ",".join(str(r) for r in routes),
+        "--begin",
+        "0",
+        "--end",
+        str(end),
+        "--step-length",
+        str(STEP),
+        "--seed",
+        str(seed),
+        "--lanechange.duration",
+        "3",
+        "--time-to-teleport",
+        "120",
+        "--collision.action",
+        "warn",
+        "--ignore-route-errors",
+        "true",
+        "--fcd-output",
+        str(fcd),
+        "--fcd-output.attributes",
+        "x,y,angle,speed,type",
+        "--precision",
+        "3",
+        "--no-step-log",
+        "true",
+        "--no-warnings",
+        "true",
+    ]
+    _run(cmd, work / "sumo.log")
+    return fcd
+
+
+@dataclass
+class Tracks:
+    """All clean agent samples of one simulation, sorted by (step, agent).
+
+    R rows; ``agent`` indexes ``ids``/``kinds``.
+    """
+
+    ids: list[str]  # (A,) SUMO ids
+    kinds: list[str]  # (A,) AgentClass names
+    step: np.ndarray  # (R,) int64
+    agent: np.ndarray  # (R,) int64
+    xy: np.ndarray  # (R, 2) float64, centre of the agent
+    heading: np.ndarray  # (R,) float64
+    speed: np.ndarray  # (R,) float64
+    removed: dict[str, int]  # reason -> number of agents removed
+
+
+def wrap_angle(a: np.ndarray) -> np.ndarray:
+    return (a + np.pi) % (2 * np.pi) - np.pi
+
+
+def load_tracks(fcd: Path, max_yaw_step: float = 0.5, jump_slack: float = 1.0) -> Tracks:
+    """Read the FCD CSV, convert conventions, remove teleports and impossible heading jumps."""
+    df = pd.read_csv(
+        fcd,
+        sep=";",
+        usecols=[
+            "timestep_time",
+            "vehicle_id",
+            "vehicle_x",
+            "vehicle_y",
+            "vehicle_angle",
+            "vehicle_type",
+            "vehicle_speed",
+        ],
+    ).dropna(subset=["vehicle_x", "vehicle_y"])
+    step = np.rint(df["timestep_time"].to_numpy() / STEP).astype(np.int64)
+    codes, ids = pd.factorize(df["vehicle_id"].to_numpy(), sort=True)
+    type_of = df.groupby(codes)["vehicle_type"].first()
+    kinds = [t if t in AGENT_CLASSES else "pedestrian" for t in type_of.reindex(range(len(ids)))]
+    length = np.array([AGENT_CLASSES[k].length for k in kinds])[codes]
+    heading = wrap_angle(np.radians(90.0 - df["vehicle_angle"].to_numpy()))
+    front = df[["vehicle_x", "vehicle_y"]].to_numpy(np.float64)
+    xy = front - 0.5 * length[:, None] * np.stack([np.cos(heading), np.sin(heading)], -1)
+    speed = df["vehicle_speed"].to_numpy(np.float64)
+
+    order = np.lexsort((step, codes))  # by agent, then step
+    a, s = codes[order], step[order]
+    same = a[1:] == a[:-1]
+    dxy = np.linalg.norm(np.diff(xy[order], axis=0), axis=1)
+    vmax = np.maximum(speed[order][1:], speed[order][:-1])
+    gap = s[1:] - s[:-1]
+    teleport = same & ((gap > 1) | (dxy > vmax * STEP * 1.5 + jump_slack))
+    is_vehicle = np.isin(np.array(kinds)[a], VEHICLE_CLASSES + ("bicycle",))
+    dyaw = np.abs(wrap_angle(np.diff(heading[order])))
+    moving = np.minimum(speed[order][1:], speed[order][:-1]) > 1.0
+    yaw_jump = same & is_vehicle[1:] & moving & (dyaw > max_yaw_step) & ~teleport
+    bad_tele = np.unique(a[1:][teleport])
+    bad_yaw = np.setdiff1d(np.unique(a[1:][yaw_jump]), bad_tele)
+    keep = ~np.isin(codes, np.concatenate([bad_tele, bad_yaw]))
+
+    order = np.lexsort((codes, step))
+    order = order[keep[order]]
+    return Tracks(
+        ids=[str(i) for i in ids],
+        kinds=kinds,
+        step=step[order],
+        agent=codes[order].astype(np.int64),
+        xy=xy[order],
+        heading=heading[order],
+        speed=speed[order],
+        removed={"teleport": int(len(bad_tele)), "heading_jump": int(len(bad_yaw))},
+    )
