@@ -1,0 +1,242 @@
+"""Preprocess AV2-format splits into padded graph shards.
+
+    python -m data_prep.preprocess --data data/sim --out data/processed/tiny --preset tiny
+    python -m data_prep.preprocess --data AV2_ROOT --out OUT --preset av2 --workers 2
+    python -m data_prep.preprocess --data data/sim --preset av2 --fit-budgets
+
+``--data`` is a dataset root holding split folders (train/val/test), or one split folder.
+A rerun skips finished shards; ``--num-shards N --shard-index K`` processes every N-th
+shard starting at K, so a cluster job array splits the work without coordination (the
+manifest is written by whichever job finds all shards present).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from hgcrn_jax import schema
+from hgcrn_jax.config import Config, GraphConfig, add_config_args, config_from_args
+from hgcrn_jax.errors import InputError
+from hgcrn_jax.fsutil import write_json_atomic
+from hgcrn_jax.graph.build import build_graph
+from hgcrn_jax.io.av2 import list_scenario_dirs, read_scenario_dir
+from hgcrn_jax.shards import MANIFEST, shard_name, write_shard
+
+SPLITS = ("train", "val", "test")
+
+
+def process_shard(dirs: list[str], cfg: GraphConfig, out: str) -> dict:
+    """Build and write one shard; return its record (ids, skipped, stats)."""
+    rows, ids, skipped, stats = [], [], [], []
+    for d in dirs:
+        try:
+            scen, lmap = read_scenario_dir(d)
+            arrays, st = build_graph(scen, lmap, cfg, source=d)
+        except InputError as err:
+            skipped.append({"scenario": Path(d).name, "reason": str(err)})
+            continue
+        rows.append(arrays)
+        ids.append(scen.scenario_id)
+        stats.append([st.agents, st.lanes, st.e0, st.e1, st.e3, *st.truncated.values()])
+    write_shard(Path(out), rows, cfg)
+    rec = {"shard": Path(out).name, "scenario_ids": ids, "skipped": skipped, "stats": stats}
+    write_json_atomic(Path(out).with_suffix(".json"), rec, indent=None)
+    return rec
+
+
+def _job(args: tuple) -> dict:
+    return process_shard(*args)
+
+
+def preprocess_split(
+    split_dir: Path,
+    out_dir: Path,
+    cfg: Config,
+    shard_size: int,
+    workers: int,
+    num_shards: int = 1,
+    shard_index: int = 0,
+) -> dict | None:
+    dirs = [str(d) for d in list_scenario_dirs(split_dir)]
+    chunks = [dirs[i : i + shard_size] for i in range(0, len(dirs), shard_size)]
+    names = [shard_name(i) for i in range(len(chunks))]
+    mine = [i for i in range(len(chunks)) if i % num_shards == shard_index]
+    todo = [
+        i
+        for i in mine
+        if not (
+            (out_dir / names[i]).exists() and (out_dir / names[i]).with_suffix(".json").exists()
+        )
+    ]
+    out_dir.mkdir(parents=True, exist_ok=True)
+    t0 = time.time()
+    n_todo = sum(len(chunks[i]) for i in todo)
+    bar = tqdm(
+        total=n_todo,
+        desc=f"preprocess {split_dir.name}",
+        unit="scen",
+        file=sys.stderr,
+        disable=None,
+    )
+    jobs = [(chunks[i], cfg.graph, str(out_dir / names[i])) for i in todo]
+    if workers > 1 and len(jobs) > 1:
+        with ProcessPoolExecutor(workers) as pool:
+            for rec in pool.map(_job, jobs):
+                bar.update(len(rec["scenario_ids"]) + len(rec["skipped"]))
+    else:
+        for job in jobs:
+            rec = _job(job)
+            bar.update(len(rec["scenario_ids"]) + len(rec["skipped"]))
+    bar.close()
+    elapsed = time.time() - t0
+    if not all((out_dir / n).with_suffix(".json").exists() for n in names):
+        return None  # other jobs of the array still work on this split
+    recs = [json.loads((out_dir / n).with_suffix(".json").read_text()) for n in names]
+    manifest = summarize(recs, cfg, split_dir, names)
+    manifest["seconds_this_run"] = round(elapsed, 2)
+    manifest["scenarios_per_s_this_run"] = round(n_todo / elapsed, 2) if elapsed > 0 else None
+    write_json_atomic(out_dir / MANIFEST, manifest)
+    return manifest
+
+
+def summarize(recs: list[dict], cfg: Config, split_dir: Path, names: list[str]) -> dict:
+    stats = np.array([s for r in recs for s in r["stats"]], np.int64).reshape(-1, 11)
+    keys = ["agents", "lanes", "e0", "e1_all_snapshots", "e3_all_snapshots"]
+    dist = {k: _describe(stats[:, i]) for i, k in enumerate(keys)}
+    tr = stats[:, 5:]
+    skipped = [s for r in recs for s in r["skipped"]]
+    return {
+        "schema_version": schema.SCHEMA_VERSION,
+        "preset": cfg.preset,
+        "graph_hash": cfg.graph_hash(),
+        "config": cfg.to_dict(),
+        "source": str(split_dir),
+        "count": int(len(stats)),
+        "shards": names,
+        "skipped": skipped,
+        "sizes": dist,
+        "truncated_scenarios": {
+            k: int((tr[:, i] > 0).sum()) for i, k in enumerate(schema.TRUNCATION_FIELDS)
+        },
+        "truncated_any_fraction": float((tr.sum(1) > 0).mean()) if len(tr) else 0.0,
+        "truncated_per_scenario": {
+            s: dict(zip(schema.TRUNCATION_FIELDS, map(int, t)))
+            for s, t in zip((i for r in recs for i in r["scenario_ids"]), tr)
+            if t.any()
+        },
+    }
+
+
+def _describe(v: np.ndarray) -> dict:
+    if not len(v):
+        return {}
+    return {
+        "mean": round(float(v.mean()), 1),
+        "p50": float(np.percentile(v, 50)),
+        "p99": float(np.percentile(v, 99)),
+        "max": int(v.max()),
+    }
+
+
+def fit_budgets(split_dir: Path, cfg: Config, limit: int, quantile: float) -> dict:
+    """Sizes with unbounded budgets over ``limit`` scenarios -> budgets at ``quantile``."""
+    big = GraphConfig(
+        **{
+            **cfg.graph.__dict__,
+            "max_agents": 4096,
+            "max_lanes": 65536,
+            "max_e0": 1 << 17,
+            "max_e1": 1 << 17,
+            "max_e3": 1 << 16,
+            "max_map_edges": 1 << 17,
+        }
+    )
+    rows = []
+    for d in tqdm(list_scenario_dirs(split_dir)[:limit], desc="fit budgets", file=sys.stderr):
+        try:
+            scen, lmap = read_scenario_dir(d)
+            arr, st = build_graph(scen, lmap, big, source=str(d))
+        except InputError:
+            continue
+        rows.append(
+            [
+                st.agents,
+                st.lanes,
+                st.e0,
+                arr["e1_mask"].sum(1).max(),
+                arr["e3_mask"].sum(1).max(),
+                arr["map_edges_mask"].sum(1).max(),
+            ]
+        )
+    v = np.array(rows)
+    q = np.percentile(v, quantile, axis=0)
+    up = lambda x, m: int(np.ceil(max(x, 1) / m) * m)  # noqa: E731
+    return {
+        "scenarios": len(v),
+        "quantile": quantile,
+        "max_agents": up(q[0], 8),
+        "max_lanes": up(q[1], 64),
+        "max_e0": up(q[2], 64),
+        "max_e1": up(q[3], 64),
+        "max_e3": up(q[4], 64),
+        "max_map_edges": up(q[5], 64),
+        "observed_max": dict(
+            zip(["agents", "lanes", "e0", "e1_snapshot", "e3_snapshot", "map"], map(int, v.max(0)))
+        ),
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--data", type=Path, default=Path("data/sim"), help="dataset root or split")
+    ap.add_argument("--out", type=Path, default=None, help="output root (data/processed/PRESET)")
+    add_config_args(ap)
+    ap.add_argument("--shard-size", type=int, default=64, help="scenarios per shard (64)")
+    ap.add_argument("--workers", type=int, default=2, help="processes (2)")
+    ap.add_argument("--num-shards", type=int, default=1, help="job-array size (1)")
+    ap.add_argument("--shard-index", type=int, default=0, help="this job's index (0)")
+    ap.add_argument(
+        "--fit-budgets",
+        action="store_true",
+        help="report budgets that truncate under 1%% of scenarios, write nothing",
+    )
+    ap.add_argument("--fit-limit", type=int, default=500, help="scenarios scanned by --fit-budgets")
+    args = ap.parse_args(argv)
+    cfg = config_from_args(args)
+    out = args.out or Path("data/processed") / cfg.preset
+    splits = [s for s in SPLITS if (args.data / s).is_dir()]
+    pairs = [(args.data / s, out / s) for s in splits] or [(args.data, out / args.data.name)]
+    if args.fit_budgets:
+        res = fit_budgets(pairs[0][0], cfg, args.fit_limit, 99.0)
+        print(json.dumps(res, indent=1))
+        return 0
+    for src, dst in pairs:
+        m = preprocess_split(
+            src, dst, cfg, args.shard_size, args.workers, args.num_shards, args.shard_index
+        )
+        if m is None:
+            print(
+                f"{src.name}: this job's shards done; manifest awaits the others", file=sys.stderr
+            )
+            continue
+        print(
+            f"{src.name}: {m['count']} scenarios, {len(m['skipped'])} skipped, "
+            f"{100 * m['truncated_any_fraction']:.1f}% truncated, "
+            f"{m['scenarios_per_s_this_run']} scen/s",
+            file=sys.stderr,
+        )
+        for s in m["skipped"]:
+            print(f"  skipped {s['scenario']}: {s['reason']}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

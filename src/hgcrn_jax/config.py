@@ -1,0 +1,203 @@
+"""Typed configuration: graph construction, model and training, with presets.
+
+Presets: ``av2`` (the paper's Argoverse 2 setting), ``av1`` (Argoverse 1: 20 observed,
+30 future steps), ``tiny`` (AV2-format data at a size a 2-core CPU trains in minutes; the
+default for ``make train`` and the tests). Any field can be overridden from the command
+line as ``--set section.field=value`` (e.g. ``--set model.hidden=64``).
+
+Values the paper leaves unstated and why we chose them (graph section):
+- ``k_nearest`` = 6: with a 3 m spacing the six nearest pieces cover the agent's lane and
+  both neighbours one node up- and downstream, so a lane change is reachable from E1.
+- ``depth = ceil(speed * horizon / gap)`` clipped to [``min_depth``, ``max_depth``]: the
+  minimum (2) keeps slow and parked agents connected ahead; the maximum bounds E1 at
+  intersections, where branching multiplies the explored set.
+- ``delta_aa`` = 40 m (L1): 3 s headway at 50 km/h is ~40 m; beyond that interaction is weak.
+- radii: agents within 100 m of the focal agent, lanes within 100 m (AV2's own crop is
+  ~100 m around the AV), so a 6 s forecast at urban speed stays on the map.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import hashlib
+import json
+from dataclasses import dataclass, field, fields, replace
+from typing import Any
+
+
+@dataclass(frozen=True)
+class GraphConfig:
+    num_observed: int = 50
+    num_future: int = 60
+    tau: int = 5  # steps per snapshot
+    agent_radius: float = 100.0  # metres from the focal agent at the last observed step
+    lane_radius: float = 100.0
+    lane_spacing: float = 3.0  # metres between lane nodes
+    k_nearest: int = 6
+    min_depth: int = 2
+    max_depth: int = 20
+    delta_aa: float = 40.0  # L1 metres
+    # budgets (fixed array sizes)
+    # budgets (fixed array sizes), fitted with `preprocess --fit-budgets` on the embedded
+    # data so that about 1% of scenarios are truncated
+    max_agents: int = 80
+    max_lanes: int = 1024
+    max_e0: int = 1088
+    max_e1: int = 960  # per snapshot; E2 is E1 reversed and has the same budget
+    max_e3: int = 1280  # per snapshot
+    max_map_edges: int = 1088  # per map relation (pre, suc, left, right)
+
+    @property
+    def num_snapshots(self) -> int:
+        return self.num_observed // self.tau
+
+    @property
+    def horizon_s(self) -> float:
+        return self.num_future * 0.1
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    hidden: int = 128
+    num_gcm_layers: int = 3
+    num_modes: int = 6
+    map_layers: int = 2
+    heterogeneous: bool = True  # False: HomoGCN (one message scheme for all z and r)
+    dynamic: bool = True  # False: HeteroGCN-static (one topology, last snapshot)
+    recurrent: bool = True  # False: no recurrence (GCM applied once on the last snapshot)
+    motion_encoder: bool = True
+    gate: str = "sum"  # spatio-temporal gate g(H, M)
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    batch_size: int = 128
+    epochs: int = 90
+    lr: float = 1e-3
+    lr_end: float = 1e-5
+    warmup_steps: int = 500
+    weight_decay: float = 0.0
+    grad_clip: float = 5.0
+    lambda_goal: float = 1.0
+    lambda_reg: float = 1.0
+    lambda_score: float = 1.0
+    score_margin: float = 0.2
+    seed: int = 0
+    checkpoint_every: int = 200  # steps
+    max_steps: int = 0  # 0: no limit beyond epochs
+    eval_max_batches: int = 0  # 0: whole validation split
+
+
+@dataclass(frozen=True)
+class Config:
+    preset: str = "av2"
+    graph: GraphConfig = field(default_factory=GraphConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def graph_hash(self) -> str:
+        """Hash of the graph settings: preprocessed data is valid for one hash."""
+        blob = json.dumps(dataclasses.asdict(self.graph), sort_keys=True).encode()
+        return hashlib.sha256(blob).hexdigest()[:16]
+
+    @staticmethod
+    def from_dict(d: dict[str, Any]) -> Config:
+        return Config(
+            preset=d["preset"],
+            graph=GraphConfig(**d["graph"]),
+            model=ModelConfig(**d["model"]),
+            train=TrainConfig(**d["train"]),
+        )
+
+
+PRESETS: dict[str, Config] = {
+    "av2": Config("av2"),
+    "av1": Config(
+        "av1",
+        graph=GraphConfig(num_observed=20, num_future=30, max_agents=64, max_e1=768, max_e3=1024),
+        model=ModelConfig(num_gcm_layers=2),
+        train=TrainConfig(epochs=40),
+    ),
+    "tiny": Config(
+        "tiny",
+        graph=GraphConfig(
+            agent_radius=50.0,
+            lane_radius=60.0,
+            lane_spacing=6.0,
+            k_nearest=4,
+            max_depth=8,
+            delta_aa=30.0,
+            max_agents=32,
+            max_lanes=320,
+            max_e0=352,
+            max_e1=384,
+            max_e3=384,
+            max_map_edges=352,
+        ),
+        model=ModelConfig(hidden=32, num_gcm_layers=2),
+        train=TrainConfig(batch_size=32, epochs=12, lr=2e-3, warmup_steps=50, checkpoint_every=100),
+    ),
+}
+
+
+def preset(name: str) -> Config:
+    if name not in PRESETS:
+        raise ValueError(f"unknown preset {name!r}; choose from {sorted(PRESETS)}")
+    return PRESETS[name]
+
+
+def _coerce(value: str, typ: Any) -> Any:
+    typ = str(typ)
+    if "bool" in typ:
+        if value.lower() in ("1", "true", "yes"):
+            return True
+        if value.lower() in ("0", "false", "no"):
+            return False
+        raise ValueError(f"not a boolean: {value!r}")
+    if "int" in typ:
+        return int(value)
+    if "float" in typ:
+        return float(value)
+    return value
+
+
+def override(cfg: Config, assignments: list[str]) -> Config:
+    """Apply ``section.field=value`` assignments (sections: graph, model, train)."""
+    for item in assignments:
+        if "=" not in item or "." not in item.split("=", 1)[0]:
+            raise ValueError(f"override {item!r} is not section.field=value")
+        key, value = item.split("=", 1)
+        section, name = key.split(".", 1)
+        if section not in ("graph", "model", "train"):
+            raise ValueError(f"unknown section {section!r} in {item!r}")
+        sub = getattr(cfg, section)
+        types = {f.name: f.type for f in fields(sub)}
+        if name not in types:
+            raise ValueError(f"unknown field {section}.{name}; fields: {sorted(types)}")
+        cfg = replace(cfg, **{section: replace(sub, **{name: _coerce(value, types[name])})})
+    return cfg
+
+
+def add_config_args(ap: argparse.ArgumentParser, default_preset: str = "tiny") -> None:
+    ap.add_argument(
+        "--preset",
+        default=default_preset,
+        choices=sorted(PRESETS),
+        help=f"configuration preset ({default_preset})",
+    )
+    ap.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="SECTION.FIELD=VALUE",
+        help="override a config field, e.g. --set model.hidden=64 (repeatable)",
+    )
+
+
+def config_from_args(args: argparse.Namespace) -> Config:
+    return override(preset(args.preset), args.overrides)

@@ -1,0 +1,128 @@
+"""The preprocessed array schema, defined once: the graph writer and the model's loader
+both use it.
+
+One scenario is a dict of fixed-size numpy arrays (a shard stacks S of them on a leading
+axis; a batch stacks B). Symbols: A = max agents, L = max lane nodes, P = snapshots,
+TAU = steps per snapshot, H = observed steps, F = future steps, E0/E1/E3 = edge budgets,
+M = map-relation edge budget.
+
+Padding convention (used everywhere): a padded node slot has its mask False; a padded edge
+has mask False and BOTH indices equal to the node budget of its side (A for agents, L for
+lanes). That index is out of range, so ``jax.ops.segment_max(..., num_segments=budget)``
+drops it and a gather with ``mode="fill"`` reads zeros: a padded edge can never alias a
+real node. Edge arrays are (2, E) with row 0 the source and row 1 the target; messages
+flow source -> target. E2 (lane -> agent) is E1 (agent -> lane) with its rows swapped and
+is not stored.
+
+Agent 0 is always the focal agent. All coordinates are in the scenario frame (origin: the
+focal agent at the last observed step, +x: its heading then); ``origin`` and ``rotation``
+map back to the city frame: city = R(rotation) @ local + origin.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from hgcrn_jax.config import GraphConfig
+from hgcrn_jax.errors import SchemaMismatchError
+
+SCHEMA_VERSION = 1
+AGENT_STATE_DIM = 6  # x, y, vx, vy, cos(heading), sin(heading)
+LANE_FEAT_DIM = 8  # mid x, y, piece dx, dy, is_intersection, lane type one-hot (3)
+MAP_RELATIONS = ("pre", "suc", "left", "right")
+TRUNCATION_FIELDS = ("agents", "lanes", "e0", "e1", "e3", "map")
+ID_CHARS = 40
+TRACK_CHARS = 24
+
+
+@dataclass(frozen=True)
+class Field:
+    shape: tuple[str | int, ...]  # symbols resolved by ``dims``
+    dtype: str
+    doc: str
+
+
+FIELDS: dict[str, Field] = {
+    "scenario_id": Field((), f"<U{ID_CHARS}", "AV2 scenario id"),
+    "origin": Field((2,), "float64", "city-frame position of the scenario frame's origin"),
+    "rotation": Field((), "float64", "city-frame heading of the scenario frame's +x axis"),
+    "agent_mask": Field(("A",), "bool", "slot holds an agent"),
+    "agent_type": Field(("A",), "int8", "index into scenario.OBJECT_TYPES"),
+    "agent_category": Field(("A",), "int8", "AV2 track category (3 focal, 2 scored)"),
+    "agent_scored": Field(("A",), "bool", "scored in AV2 (focal or scored track)"),
+    "agent_track_id": Field(("A",), f"<U{TRACK_CHARS}", "AV2 track id"),
+    "agent_valid": Field(("P", "A"), "bool", "observed at the snapshot's last step"),
+    "agent_state": Field(("P", "A", AGENT_STATE_DIM), "float32", "state at snapshot's last step"),
+    "agent_disp": Field(("P", "A", "TAU", 2), "float32", "per-step displacements of the group"),
+    "agent_disp_valid": Field(("P", "A", "TAU"), "bool", "both ends of the displacement observed"),
+    "agent_history": Field(("A", "H", 2), "float32", "observed positions"),
+    "agent_history_valid": Field(("A", "H"), "bool", ""),
+    "target": Field(("A", "F", 2), "float32", "future positions"),
+    "target_valid": Field(("A", "F"), "bool", ""),
+    "lane_mask": Field(("L",), "bool", "slot holds a lane node"),
+    "lane_feat": Field(("L", LANE_FEAT_DIM), "float32", "lane-node features"),
+    "lane_coord": Field(("L", 2), "float32", "lane-node coordinate (piece midpoint)"),
+    "e0": Field((2, "E0"), "int32", "lane -> lane along the road (static)"),
+    "e0_mask": Field(("E0",), "bool", ""),
+    "e1": Field(("P", 2, "E1"), "int32", "agent -> lane per snapshot"),
+    "e1_mask": Field(("P", "E1"), "bool", ""),
+    "e3": Field(("P", 2, "E3"), "int32", "agent -> agent per snapshot (symmetric)"),
+    "e3_mask": Field(("P", "E3"), "bool", ""),
+    "map_edges": Field((len(MAP_RELATIONS), 2, "M"), "int32", "lane-graph relations"),
+    "map_edges_mask": Field((len(MAP_RELATIONS), "M"), "bool", ""),
+    "truncated": Field((len(TRUNCATION_FIELDS),), "int32", "items dropped by the budgets"),
+}
+
+
+def dims(cfg: GraphConfig) -> dict[str, int]:
+    return {
+        "A": cfg.max_agents,
+        "L": cfg.max_lanes,
+        "P": cfg.num_snapshots,
+        "TAU": cfg.tau,
+        "H": cfg.num_observed,
+        "F": cfg.num_future,
+        "E0": cfg.max_e0,
+        "E1": cfg.max_e1,
+        "E3": cfg.max_e3,
+        "M": cfg.max_map_edges,
+    }
+
+
+def shapes(cfg: GraphConfig) -> dict[str, tuple[tuple[int, ...], np.dtype]]:
+    """Resolved (shape, dtype) of every field for one scenario."""
+    d = dims(cfg)
+    return {
+        name: (tuple(d[s] if isinstance(s, str) else s for s in f.shape), np.dtype(f.dtype))
+        for name, f in FIELDS.items()
+    }
+
+
+def empty(cfg: GraphConfig) -> dict[str, np.ndarray]:
+    """A fully padded scenario (all masks False, padded edges at the sentinel)."""
+    out = {name: np.zeros(shape, dtype) for name, (shape, dtype) in shapes(cfg).items()}
+    out["e0"][:] = cfg.max_lanes
+    out["map_edges"][:] = cfg.max_lanes
+    out["e1"][:, 0] = cfg.max_agents
+    out["e1"][:, 1] = cfg.max_lanes
+    out["e3"][:] = cfg.max_agents
+    return out
+
+
+def check(arrays: dict[str, np.ndarray], cfg: GraphConfig, source: str, batched: int = 0) -> None:
+    """Raise SchemaMismatchError unless ``arrays`` match the schema (with ``batched``
+    leading axes)."""
+    want = shapes(cfg)
+    missing = sorted(set(want) - set(arrays))
+    if missing:
+        raise SchemaMismatchError(source, f"missing fields {missing} (schema v{SCHEMA_VERSION})")
+    for name, (shape, dtype) in want.items():
+        arr = arrays[name]
+        if arr.shape[batched:] != shape or arr.dtype != dtype:
+            raise SchemaMismatchError(
+                source,
+                f"field {name} is {arr.dtype}{arr.shape[batched:]}, schema v{SCHEMA_VERSION} "
+                f"wants {dtype}{shape}: preprocessed with another config?",
+            )
