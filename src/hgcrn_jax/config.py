@@ -68,6 +68,7 @@ class ModelConfig:
     recurrent: bool = True  # False: no recurrence (GCM applied once on the last snapshot)
     motion_encoder: bool = True
     gate: str = "sum"  # spatio-temporal gate g(H, M)
+    norm: bool = True  # LayerNorm inside the operator (see model.hetero_conv)
 
 
 @dataclass(frozen=True)
@@ -139,7 +140,7 @@ PRESETS: dict[str, Config] = {
             max_map_edges=352,
         ),
         model=ModelConfig(hidden=32, num_gcm_layers=2),
-        train=TrainConfig(batch_size=32, epochs=12, lr=2e-3, warmup_steps=50, checkpoint_every=100),
+        train=TrainConfig(batch_size=32, epochs=10, lr=2e-3, warmup_steps=50, checkpoint_every=100),
     ),
 }
 

@@ -1,0 +1,98 @@
+"""Argoverse 2 forecasting metrics (numpy, no JAX), as the official API computes them.
+
+Per agent, for K forecasts of T steps with probabilities p (normalised to sum 1):
+ADE/FDE per mode; miss = FDE strictly over 2.0 m; brier-FDE = FDE + (1 - p)^2. The
+leaderboard picks k* = argmin FDE (first index on ties) and reports minADE = ADE[k*],
+minFDE = FDE[k*], MR = miss[k*], brier-minFDE = brier-FDE[k*]. K = 1 metrics use the single
+most probable mode. Aggregates are means over agents.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+MISS_THRESHOLD = 2.0
+
+
+def ade_fde(forecasts: np.ndarray, gt: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """forecasts (..., K, T, 2), gt (..., T, 2) -> ADE (..., K), FDE (..., K)."""
+    err = np.linalg.norm(forecasts - gt[..., None, :, :], axis=-1)  # (..., K, T)
+    return err.mean(-1), err[..., -1]
+
+
+def normalise(probs: np.ndarray) -> np.ndarray:
+    p = np.asarray(probs, np.float64)
+    return p / p.sum(-1, keepdims=True)
+
+
+def per_mode(
+    forecasts: np.ndarray, gt: np.ndarray, probs: np.ndarray, miss_threshold: float = MISS_THRESHOLD
+) -> dict[str, np.ndarray]:
+    """The official per-mode outputs: ade, fde, is_missed, brier_fde (each (..., K))."""
+    ade, fde = ade_fde(np.asarray(forecasts, np.float64), np.asarray(gt, np.float64))
+    p = normalise(probs)
+    return {
+        "ade": ade,
+        "fde": fde,
+        "is_missed": fde > miss_threshold,
+        "brier_fde": fde + (1.0 - p) ** 2,
+    }
+
+
+def per_agent(
+    forecasts: np.ndarray, gt: np.ndarray, probs: np.ndarray, miss_threshold: float = MISS_THRESHOLD
+) -> dict[str, np.ndarray]:
+    """Leaderboard selection per agent: k*, minADE, minFDE, MR, brier-minFDE (each (...,))."""
+    m = per_mode(forecasts, gt, probs, miss_threshold)
+    k = np.argmin(m["fde"], axis=-1)  # first index on ties
+
+    def pick(x: np.ndarray) -> np.ndarray:
+        return np.take_along_axis(x, k[..., None], axis=-1)[..., 0]
+
+    return {
+        "best_mode": k,
+        "min_ade": pick(m["ade"]),
+        "min_fde": pick(m["fde"]),
+        "miss": pick(m["is_missed"]),
+        "brier_min_fde": pick(m["brier_fde"]),
+    }
+
+
+def top1(forecasts: np.ndarray, probs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The most probable mode (first on ties) as a K = 1 forecast."""
+    k = np.argmax(probs, axis=-1)
+    f = np.take_along_axis(forecasts, k[..., None, None, None], axis=-3)
+    return f, np.ones(f.shape[:-2])
+
+
+def summarize(
+    forecasts: np.ndarray, probs: np.ndarray, gt: np.ndarray, miss_threshold: float = MISS_THRESHOLD
+) -> dict[str, float]:
+    """Means over agents: forecasts (N, K, T, 2), probs (N, K), gt (N, T, 2)."""
+    n = len(gt)
+    if n == 0:
+        return {"count": 0}
+    out: dict[str, float] = {"count": int(n)}
+    f1, p1 = top1(forecasts, probs)
+    a1 = per_agent(f1, gt, p1, miss_threshold)
+    ak = per_agent(forecasts, gt, probs, miss_threshold)
+    K = forecasts.shape[-3]
+    out.update(
+        {
+            "minADE@1": float(a1["min_ade"].mean()),
+            "minFDE@1": float(a1["min_fde"].mean()),
+            "MR@1": float(a1["miss"].mean()),
+        }
+    )
+    out.update(
+        {
+            f"minADE@{K}": float(ak["min_ade"].mean()),
+            f"minFDE@{K}": float(ak["min_fde"].mean()),
+            f"MR@{K}": float(ak["miss"].mean()),
+            f"brier-minFDE@{K}": float(ak["brier_min_fde"].mean()),
+        }
+    )
+    return out
+
+
+METRIC_COLUMNS = ("minADE@1", "minFDE@1", "MR@1", "minADE@6", "minFDE@6", "MR@6", "brier-minFDE@6")

@@ -1,0 +1,101 @@
+"""The heterogeneous graph convolution operator (eqs. 6-10) and the GCM stack.
+
+For each relation r and edge j -> i:
+    rel  = psi_r((Q_z h_i) * h_j, c_i - c_j)          psi: linear + ReLU, Q_z per target type
+    m_ji = f_r(h_j || rel)                             f: MLP 2d -> d
+    msg_i = ReLU(sum_r max_{j in N_r(i)} m_ji)         max via segment_max; 0 with no neighbour
+    h_i' = ReLU(W_z [nu_z(h_i) || msg_i] + h_i)        nu: linear + ReLU, W_z per node type
+``heterogeneous=False`` gives HomoGCN: one psi/f/Q/W/nu for every relation and node type.
+
+``norm=True`` (the default) adds a LayerNorm inside psi, f, nu and before the residual,
+as LaneGCN does with GroupNorm. The paper's equations have none, but without it the
+Hadamard product makes the recurrent stack grow super-exponentially: with random weights
+the states overflow float32 by the 5th snapshot (measured on the embedded data).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from hgcrn_jax.model.graph_batch import Edges
+from hgcrn_jax.model.layers import MLP, Norm
+from hgcrn_jax.model.ops import gather, segment_max
+
+AGENT, LANE = 0, 1
+# relation name -> (source node type, target node type)
+RELATIONS: dict[str, tuple[int, int]] = {
+    "e0": (LANE, LANE),  # lane -> lane
+    "e1": (AGENT, LANE),  # agent -> lane
+    "e2": (LANE, AGENT),  # lane -> agent (E1 reversed)
+    "e3": (AGENT, AGENT),  # agent -> agent
+}
+
+
+def relation_edges(e0: Edges, e1: Edges, e3: Edges) -> dict[str, Edges]:
+    """The four relations of a snapshot; E2 is E1 with source and target swapped."""
+    return {"e0": e0, "e1": e1, "e2": Edges(e1.tgt, e1.src, e1.mask), "e3": e3}
+
+
+class HeteroConv(nn.Module):
+    hidden: int
+    heterogeneous: bool = True
+    norm: bool = True
+
+    @nn.compact
+    def __call__(
+        self,
+        h: tuple[jax.Array, jax.Array],
+        c: tuple[jax.Array, jax.Array],
+        edges: dict[str, Edges],
+    ) -> tuple[jax.Array, jax.Array]:
+        d = self.hidden
+        made: dict[str, nn.Module] = {}
+
+        def part(kind: str, ident: object, make: Callable[[str], nn.Module]) -> nn.Module:
+            name = f"{kind}_{ident}" if self.heterogeneous else kind
+            if name not in made:
+                made[name] = make(name)
+            return made[name]
+
+        msg = [jnp.zeros_like(h[AGENT]), jnp.zeros_like(h[LANE])]
+        for r, e in edges.items():
+            zs, zt = RELATIONS[r]
+            q = part("q", zt, lambda n: nn.Dense(d, name=n))
+            psi = part("psi", r, lambda n: nn.Dense(d, name=n))
+            psi_norm = part("psi_norm", r, lambda n: Norm(self.norm, name=n))
+            f = part("f", r, lambda n: MLP((d, d), norm=self.norm, name=n))
+            hi, hj = gather(h[zt], e.tgt), gather(h[zs], e.src)
+            dc = gather(c[zt], e.tgt) - gather(c[zs], e.src)
+            rel = nn.relu(psi_norm(psi(jnp.concatenate([q(hi) * hj, dc], -1))))
+            m = f(jnp.concatenate([hj, rel], -1))
+            msg[zt] = msg[zt] + segment_max(m, e.tgt, e.mask, h[zt].shape[0])
+        out = []
+        for z in (AGENT, LANE):
+            nu = part("nu", z, lambda n: nn.Dense(d, name=n))
+            nu_norm = part("nu_norm", z, lambda n: Norm(self.norm, name=n))
+            w = part("w", z, lambda n: nn.Dense(d, name=n))
+            w_norm = part("w_norm", z, lambda n: Norm(self.norm, name=n))
+            upd = w_norm(w(jnp.concatenate([nn.relu(nu_norm(nu(h[z]))), nn.relu(msg[z])], -1)))
+            out.append(nn.relu(upd + h[z]))
+        return out[AGENT], out[LANE]
+
+
+class GCM(nn.Module):
+    """A stack of ``num_layers`` operators applied to one snapshot."""
+
+    hidden: int
+    num_layers: int
+    heterogeneous: bool = True
+    norm: bool = True
+    conv: type[nn.Module] = HeteroConv
+
+    @nn.compact
+    def __call__(self, h, c, edges):
+        for i in range(self.num_layers):
+            conv = self.conv(self.hidden, self.heterogeneous, self.norm, name=f"conv_{i}")
+            h = conv(h, c, edges)
+        return h

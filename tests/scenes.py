@@ -1,0 +1,75 @@
+"""Hand-made and random scenes for graph and model tests."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from hgcrn_jax.scenario import LaneMap, LaneSegment, Scenario
+
+
+def lane(lid, pts, succ=(), pred=(), left=None, right=None, inter=False, ltype="VEHICLE"):
+    c = np.concatenate([np.asarray(pts, float), np.zeros((len(pts), 1))], 1)
+    return LaneSegment(
+        lid,
+        c,
+        c + [0, 1.75, 0],
+        c - [0, 1.75, 0],
+        tuple(pred),
+        tuple(succ),
+        left,
+        right,
+        inter,
+        ltype,
+    )
+
+
+def straight_road() -> LaneMap:
+    """East-bound lanes 1 -> 2 (with 3 to their left, also east-bound, 3 -> 2), a west-bound
+    lane 9 across the centre line, and an intersection lane 5 after lane 2."""
+    lanes = [
+        lane(1, [[-60, 0], [0, 0]], succ=(2,), left=3),
+        lane(2, [[0, 0], [40, 0]], succ=(5,), pred=(1, 3)),
+        lane(3, [[-60, 3.5], [0, 3.5]], succ=(2,), right=1, left=9),
+        lane(9, [[60, 7.0], [-60, 7.0]], left=3),
+        lane(5, [[40, 0], [50, 5], [52, 15]], pred=(2,), inter=True),
+    ]
+    return LaneMap({seg.id: seg for seg in lanes})
+
+
+def scenario(
+    positions: np.ndarray,
+    headings: np.ndarray | None = None,
+    valid: np.ndarray | None = None,
+    types: tuple[str, ...] | None = None,
+    num_observed: int = 50,
+) -> Scenario:
+    n, T, _ = positions.shape
+    if headings is None:
+        d = np.diff(positions, axis=1, append=positions[:, -1:] * 2 - positions[:, -2:-1])
+        headings = np.arctan2(d[..., 1], d[..., 0])
+    if valid is None:
+        valid = np.ones((n, T), bool)
+    vel = np.gradient(positions, 0.1, axis=1)
+    cats = np.full(n, 2, np.int64)
+    cats[0] = 3
+    return Scenario(
+        scenario_id="test-scene",
+        city="test",
+        track_ids=tuple(str(i) for i in range(n)),
+        object_types=types or ("vehicle",) * n,
+        categories=cats,
+        positions=positions.astype(float),
+        headings=headings.astype(float),
+        velocities=vel,
+        valid=valid,
+        focal_index=0,
+        av_index=n - 1,
+        num_observed=num_observed,
+    )
+
+
+def moving_agents(starts, speeds, heading=0.0, T=110) -> np.ndarray:
+    """(N, T, 2) agents moving in a straight line at constant speed."""
+    t = np.arange(T) * 0.1
+    u = np.array([np.cos(heading), np.sin(heading)])
+    return np.stack([np.asarray(s, float) + (v * t)[:, None] * u for s, v in zip(starts, speeds)])

@@ -1,0 +1,318 @@
+"""The model: the operator against the paper's equations in numpy, padding and order
+invariance, shapes, training, checkpoints, resume after kill -9, one compile."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from hgcrn_jax.config import override, preset
+from hgcrn_jax.model.graph_batch import Edges
+from hgcrn_jax.model.hetero_conv import HeteroConv, relation_edges
+from hgcrn_jax.model.ops import segment_max
+
+ROOT = Path(__file__).resolve().parents[1]
+D = 4
+
+
+def _graph(rng):
+    h = (
+        jnp.asarray(rng.normal(size=(3, D)), jnp.float32),
+        jnp.asarray(rng.normal(size=(4, D)), jnp.float32),
+    )
+    c = (
+        jnp.asarray(rng.normal(size=(3, 2)), jnp.float32),
+        jnp.asarray(rng.normal(size=(4, 2)), jnp.float32),
+    )
+    # agent 2 and lane 3 receive nothing in any relation
+    e0 = ([0, 1, 2, 0], [1, 2, 0, 2])
+    e1 = ([0, 1, 1], [0, 1, 2])  # agent -> lane
+    e3 = ([0, 1], [1, 0])
+    return h, c, e0, e1, e3
+
+
+def _edges(src, tgt, pad=0, sentinel_src=0, sentinel_tgt=0):
+    s = np.array(list(src) + [sentinel_src] * pad, np.int32)
+    t = np.array(list(tgt) + [sentinel_tgt] * pad, np.int32)
+    m = np.array([True] * len(src) + [False] * pad)
+    return Edges(jnp.asarray(s), jnp.asarray(t), jnp.asarray(m))
+
+
+def _rels(e0, e1, e3, pad=0):
+    return relation_edges(_edges(*e0, pad, 4, 4), _edges(*e1, pad, 3, 4), _edges(*e3, pad, 3, 3))
+
+
+def _dense(p, x):
+    return x @ np.asarray(p["kernel"]) + np.asarray(p["bias"])
+
+
+def _numpy_operator(params, h, c, rels):
+    """Eqs. 6-10 of the paper written out directly."""
+    relu = lambda x: np.maximum(x, 0)  # noqa: E731
+    P = params["params"]
+    h = [np.asarray(x, np.float64) for x in h]
+    c = [np.asarray(x, np.float64) for x in c]
+    kinds = {"e0": (1, 1), "e1": (0, 1), "e2": (1, 0), "e3": (0, 0)}
+    msg = [np.zeros_like(h[0]), np.zeros_like(h[1])]
+    for r, e in rels.items():
+        zs, zt = kinds[r]
+        best = np.full_like(h[zt], -np.inf)
+        for s, t, m in zip(np.asarray(e.src), np.asarray(e.tgt), np.asarray(e.mask)):
+            if not m:
+                continue
+            hi, hj = h[zt][t], h[zs][s]
+            rel = relu(
+                _dense(
+                    P[f"psi_{r}"],
+                    np.concatenate([_dense(P[f"q_{zt}"], hi) * hj, c[zt][t] - c[zs][s]]),
+                )
+            )
+            f = P[f"f_{r}"]
+            out = _dense(f["Dense_1"], relu(_dense(f["Dense_0"], np.concatenate([hj, rel]))))
+            best[t] = np.maximum(best[t], out)
+        msg[zt] += np.where(np.isfinite(best), best, 0.0)  # no neighbour: 0
+    res = []
+    for z in (0, 1):
+        nu = relu(_dense(P[f"nu_{z}"], h[z]))
+        res.append(relu(_dense(P[f"w_{z}"], np.concatenate([nu, relu(msg[z])], -1)) + h[z]))
+    return res
+
+
+def test_operator_matches_the_paper_equations_in_numpy():
+    h, c, e0, e1, e3 = _graph(np.random.default_rng(0))
+    rels = _rels(e0, e1, e3)
+    conv = HeteroConv(D, heterogeneous=True, norm=False)
+    params = conv.init(jax.random.key(0), h, c, rels)
+    got = conv.apply(params, h, c, rels)
+    want = _numpy_operator(params, h, c, rels)
+    for g, w in zip(got, want):
+        np.testing.assert_allclose(np.asarray(g), w, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("norm", [False, True])
+def test_padding_and_edge_order_change_nothing(norm):
+    h, c, e0, e1, e3 = _graph(np.random.default_rng(1))
+    conv = HeteroConv(D, norm=norm)
+    base_rels = _rels(e0, e1, e3)
+    params = conv.init(jax.random.key(1), h, c, base_rels)
+    base = conv.apply(params, h, c, base_rels)
+    padded = conv.apply(params, h, c, _rels(e0, e1, e3, pad=5))
+    perm = lambda e: (list(reversed(e[0])), list(reversed(e[1])))  # noqa: E731
+    permuted = conv.apply(params, h, c, _rels(perm(e0), perm(e1), perm(e3)))
+    for a, b, p in zip(base, padded, permuted):
+        # identical up to float32 rounding of differently sized reductions
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-6)
+        np.testing.assert_allclose(np.asarray(a), np.asarray(p), rtol=1e-6, atol=1e-6)
+
+
+def test_isolated_nodes_get_zero_messages_and_finite_gradients():
+    data = jnp.ones((3, 2)) * -5.0
+    out = segment_max(data, jnp.array([0, 0, 9]), jnp.array([True, True, False]), 3)
+    np.testing.assert_array_equal(np.asarray(out), [[-5, -5], [0, 0], [0, 0]])
+    h, c, e0, e1, e3 = _graph(np.random.default_rng(2))
+    rels = _rels(e0, e1, e3, pad=2)
+    conv = HeteroConv(D)
+    params = conv.init(jax.random.key(2), h, c, rels)
+    grads = jax.grad(lambda p, h: sum(x.sum() for x in conv.apply(p, h, c, rels)), argnums=(0, 1))(
+        params, h
+    )
+    assert all(bool(jnp.all(jnp.isfinite(g))) for g in jax.tree.leaves(grads))
+
+
+def test_homogeneous_variant_shares_parameters():
+    h, c, e0, e1, e3 = _graph(np.random.default_rng(3))
+    rels = _rels(e0, e1, e3)
+    het = HeteroConv(D).init(jax.random.key(0), h, c, rels)["params"]
+    hom = HeteroConv(D, heterogeneous=False).init(jax.random.key(0), h, c, rels)["params"]
+    assert {"psi_e0", "psi_e3", "q_0", "q_1", "w_0", "w_1"} <= set(het)
+    assert {"psi", "f", "q", "nu", "w"} <= set(hom) and "psi_e0" not in hom
+
+
+# ------------------------------------------------------------------ the assembled model
+
+SMALL = override(
+    preset("tiny"),
+    [
+        "model.hidden=16",
+        "model.num_gcm_layers=1",
+        "train.batch_size=4",
+        "train.checkpoint_every=2",
+        "train.warmup_steps=2",
+        "train.epochs=1",
+    ],
+)
+
+
+@pytest.fixture(scope="session")
+def tiny_processed(tiny_sim, tmp_path_factory):
+    """The tiny simulation's scenarios preprocessed (train/val) at the SMALL config."""
+    import data_prep.preprocess as prep
+    from hgcrn_jax.io import av2
+
+    res, _ = tiny_sim
+    root = tmp_path_factory.mktemp("data")
+    sims = res.scenarios
+    split = {"train": sims[: max(8, len(sims) - 4)], "val": sims[-4:]}
+    for name, items in split.items():
+        for s in items:
+            av2.write_scenario_dir(s.scenario, s.lane_map, root / "raw" / name)
+        prep.preprocess_split(root / "raw" / name, root / "proc" / name, SMALL, 4, 1)
+    return root / "proc"
+
+
+@pytest.fixture(scope="session")
+def trainer_and_data(tiny_processed):
+    from hgcrn_jax.pipeline import fit_edge_budgets
+    from hgcrn_jax.shards import load_split
+    from hgcrn_jax.train import Trainer
+
+    data = load_split(tiny_processed / "train", SMALL.graph, SMALL.graph_hash())
+    budgets = fit_edge_budgets(data, SMALL.train.batch_size)
+    return Trainer(SMALL, 100), data, budgets
+
+
+def _batch(data, budgets, start=0):
+    from hgcrn_jax.pipeline import pack, take
+
+    return pack(take(data, np.arange(start, start + budgets.batch_size)), budgets)
+
+
+def test_model_output_shapes_and_no_cross_talk_between_scenarios(trainer_and_data):
+    from hgcrn_jax.pipeline import full_budgets, pack, take
+
+    trainer, data, budgets = trainer_and_data
+    batch = _batch(data, budgets)
+    state = trainer.init(batch)
+    traj, scores = trainer.predict(state["params"], batch)
+    g, K = SMALL.graph, SMALL.model.num_modes
+    assert traj.shape == (4, g.max_agents, K, g.num_future, 2)
+    assert scores.shape == (4, g.max_agents, K)
+    assert bool(jnp.all(jnp.isfinite(traj)))
+    # scenario 0 alone (batch of 1, unpacked budgets) predicts the same as within the batch
+    one = pack(take(data, np.arange(1)), full_budgets(data, 1))
+    t1, s1 = trainer.predict(state["params"], one)
+    np.testing.assert_allclose(np.asarray(t1[0]), np.asarray(traj[0]), rtol=2e-4, atol=2e-3)
+    np.testing.assert_allclose(np.asarray(s1[0]), np.asarray(scores[0]), rtol=2e-4, atol=2e-4)
+
+
+def test_training_steps_reduce_the_loss_and_compile_once(trainer_and_data):
+    trainer, data, budgets = trainer_and_data
+    batch = _batch(data, budgets)
+    state = trainer.init(batch)
+    losses = []
+    for _ in range(12):
+        state, parts = trainer.train_step(state, batch)
+        losses.append(float(parts["loss"]))
+    assert losses[-1] < 0.8 * losses[0], losses
+    # other batches of the same shapes reuse the compiled program
+    for start in (1, 2, 3):
+        state, _ = trainer.train_step(state, _batch(data, budgets, start))
+    assert trainer.train_step._cache_size() == 1
+
+
+def test_checkpoint_restore_gives_an_identical_next_step(trainer_and_data, tmp_path):
+    import orbax.checkpoint as ocp
+
+    from hgcrn_jax.train import _managers, restore, save
+
+    trainer, data, budgets = trainer_and_data
+    batch = _batch(data, budgets)
+    state = trainer.init(batch)
+    state, _ = trainer.train_step(state, batch)
+    latest, _ = _managers(tmp_path)
+    save(latest, state, {"epoch": 0, "batch": 1, "best": None})
+    abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, state)
+    restored, meta = restore(latest, abstract)
+    assert meta["batch"] == 1
+    copy = jax.tree.map(jnp.array, state)  # the step donates its input
+    a, pa = trainer.train_step(copy, batch)
+    b, pb = trainer.train_step(restored, batch)
+    assert float(pa["loss"]) == float(pb["loss"])
+    for x, y in zip(jax.tree.leaves(a["params"]), jax.tree.leaves(b["params"])):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+def test_kill_during_training_then_resume(tiny_processed, tmp_path):
+    run = tmp_path / "run"
+    cmd = [
+        sys.executable,
+        "-m",
+        "hgcrn_jax.train",
+        "--data",
+        str(tiny_processed),
+        "--run-dir",
+        str(run),
+        "--preset",
+        "tiny",
+        *sum(
+            (
+                ["--set", s]
+                for s in [
+                    "model.hidden=16",
+                    "model.num_gcm_layers=1",
+                    "train.batch_size=4",
+                    "train.checkpoint_every=2",
+                    "train.warmup_steps=2",
+                    "train.epochs=200",
+                ]
+            ),
+            [],
+        ),
+    ]
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    proc = subprocess.Popen(
+        cmd,
+        cwd=ROOT,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        start_new_session=True,
+    )
+    deadline = time.time() + 240
+    ckpt = run / "checkpoints"
+    while time.time() < deadline:
+        steps = [int(p.name) for p in ckpt.glob("*") if p.name.isdigit()] if ckpt.exists() else []
+        if steps and max(steps) >= 4:
+            break
+        time.sleep(0.5)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    steps = sorted(int(p.name) for p in ckpt.glob("*") if p.name.isdigit())
+    assert steps, "no checkpoint was written before the kill"
+    saved = max(steps)
+    out = subprocess.run(
+        cmd[:-1] + ["train.epochs=200", "--set", f"train.max_steps={saved + 2}"],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert "another configuration" in out.stderr  # max_steps changed: config differs
+    out = subprocess.run(
+        cmd + ["--stop-after", "2"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=300
+    )
+    assert out.returncode == 0, out.stderr[-2000:]
+    resumed = [line for line in (out.stdout + out.stderr).splitlines() if "resumed from" in line]
+    assert resumed and int(resumed[0].split("step ")[1].split()[0]) >= saved - 2
+
+
+def test_config_overrides_are_typed():
+    cfg = override(
+        preset("av2"), ["model.hidden=64", "graph.delta_aa=25.5", "model.heterogeneous=false"]
+    )
+    assert cfg.model.hidden == 64 and cfg.graph.delta_aa == 25.5
+    assert cfg.model.heterogeneous is False
+    with pytest.raises(ValueError, match="unknown field"):
+        override(cfg, ["model.hiden=3"])
+    assert replace(cfg, preset="x").graph_hash() == cfg.graph_hash()
