@@ -6,6 +6,8 @@ from pathlib import Path
 
 import pytest
 
+from hgcrn_jax.config import override, preset
+
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = ROOT.parent / "shared" / "data"
 AV2_SAMPLE_ID = "0a1e6f0a-1817-4a98-b02e-db8c9327d151"
@@ -44,3 +46,44 @@ def tiny_sim(sumo_available, tmp_path_factory):
     net = _network_cache(work / "networks" / "braunschweig.net.xml")
     assert res.scenarios, "the tiny simulation produced no scenario"
     return res, net
+
+
+SMALL = override(
+    preset("tiny"),
+    [
+        "model.hidden=16",
+        "model.num_gcm_layers=1",
+        "train.batch_size=4",
+        "train.checkpoint_every=2",
+        "train.warmup_steps=2",
+        "train.epochs=1",
+    ],
+)
+
+
+@pytest.fixture(scope="session")
+def tiny_processed(tiny_sim, tmp_path_factory):
+    """The tiny simulation's scenarios preprocessed (train/val) at the SMALL config."""
+    import data_prep.preprocess as prep
+    from hgcrn_jax.io import av2
+
+    res, _ = tiny_sim
+    root = tmp_path_factory.mktemp("data")
+    sims = res.scenarios
+    split = {"train": sims[: max(8, len(sims) - 4)], "val": sims[-4:]}
+    for name, items in split.items():
+        for s in items:
+            av2.write_scenario_dir(s.scenario, s.lane_map, root / "raw" / name)
+        prep.preprocess_split(root / "raw" / name, root / "proc" / name, SMALL, 4, 1)
+    return root / "proc"
+
+
+@pytest.fixture(scope="session")
+def trained_run(tiny_processed, tmp_path_factory):
+    """A run directory trained for a few steps at the SMALL config."""
+    from hgcrn_jax.train import train
+
+    run = tmp_path_factory.mktemp("run")
+    cfg = override(SMALL, ["train.max_steps=3"])
+    train(cfg, tiny_processed, run, log=lambda *_: None)
+    return run

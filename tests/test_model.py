@@ -15,6 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import SMALL
 
 from hgcrn_jax.config import override, preset
 from hgcrn_jax.model.graph_batch import Edges
@@ -139,35 +140,6 @@ def test_homogeneous_variant_shares_parameters():
 
 
 # ------------------------------------------------------------------ the assembled model
-
-SMALL = override(
-    preset("tiny"),
-    [
-        "model.hidden=16",
-        "model.num_gcm_layers=1",
-        "train.batch_size=4",
-        "train.checkpoint_every=2",
-        "train.warmup_steps=2",
-        "train.epochs=1",
-    ],
-)
-
-
-@pytest.fixture(scope="session")
-def tiny_processed(tiny_sim, tmp_path_factory):
-    """The tiny simulation's scenarios preprocessed (train/val) at the SMALL config."""
-    import data_prep.preprocess as prep
-    from hgcrn_jax.io import av2
-
-    res, _ = tiny_sim
-    root = tmp_path_factory.mktemp("data")
-    sims = res.scenarios
-    split = {"train": sims[: max(8, len(sims) - 4)], "val": sims[-4:]}
-    for name, items in split.items():
-        for s in items:
-            av2.write_scenario_dir(s.scenario, s.lane_map, root / "raw" / name)
-        prep.preprocess_split(root / "raw" / name, root / "proc" / name, SMALL, 4, 1)
-    return root / "proc"
 
 
 @pytest.fixture(scope="session")

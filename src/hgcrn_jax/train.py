@@ -80,7 +80,7 @@ class Trainer:
         (_, parts), grads = jax.value_and_grad(f, has_aux=True)(state["params"])
         updates, opt_state = self.tx.update(grads, state["opt_state"], state["params"])
         params = optax.apply_updates(state["params"], updates)
-        parts = {**parts, "grad_norm": optax.global_norm(grads)}
+        parts = {**parts, "grad_norm": optax.tree.norm(grads)}
         return {"params": params, "opt_state": opt_state, "step": state["step"] + 1}, parts
 
 

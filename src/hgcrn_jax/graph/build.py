@@ -81,15 +81,14 @@ def build_graph(
     """The padded arrays of one scenario (see ``schema``) and its graph statistics."""
     H, F, tau, P = cfg.num_observed, cfg.num_future, cfg.tau, cfg.num_snapshots
     A, L = cfg.max_agents, cfg.max_lanes
-    if scen.num_observed < H or scen.num_steps - scen.num_observed < F:
+    if scen.num_observed < H:
         raise InvalidValuesError(
-            source,
-            f"scenario has {scen.num_observed} observed / "
-            f"{scen.num_steps - scen.num_observed} future steps, config needs {H} / {F}",
+            source, f"scenario has {scen.num_observed} observed steps, the config needs {H}"
         )
+    n_fut = min(F, scen.num_steps - scen.num_observed)  # test splits have no future
     t_now = scen.num_observed - 1
     hist = slice(scen.num_observed - H, scen.num_observed)
-    fut = slice(scen.num_observed, scen.num_observed + F)
+    fut = slice(scen.num_observed, scen.num_observed + n_fut)
     frame = focal_frame(scen.positions, scen.headings, scen.focal_index, t_now)
     out = schema.empty(cfg)
     trunc = dict.fromkeys(schema.TRUNCATION_FIELDS, 0)
@@ -126,8 +125,8 @@ def build_graph(
     tgt_val = scen.valid[idx][:, fut]
     tgt = frame.to_local(scen.positions[idx][:, fut])
     tgt[~tgt_val] = 0.0
-    out["target"][:n] = tgt
-    out["target_valid"][:n] = tgt_val
+    out["target"][:n, :n_fut] = tgt
+    out["target_valid"][:n, :n_fut] = tgt_val
     out["scenario_id"][...] = scen.scenario_id
     out["origin"][:] = frame.origin
     out["rotation"][...] = frame.rotation

@@ -1,0 +1,64 @@
+"""The Python API: load a trained run once, forecast raw AV2 scenarios in city coordinates.
+
+from hgcrn_jax.api import Forecaster
+fc = Forecaster.from_run("runs/default")
+out = fc.forecast("path/to/scenario_dir")   # {track_id: (trajectories, probabilities)}
+traj, prob = out[focal_track_id]            # (K, 60, 2) city frame, (K,) summing to 1
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from hgcrn_jax import schema
+from hgcrn_jax.config import Config
+from hgcrn_jax.evaluation import softmax
+from hgcrn_jax.graph.build import build_graph
+from hgcrn_jax.io.av2 import read_scenario_dir
+from hgcrn_jax.pipeline import full_budgets, pack
+from hgcrn_jax.submission import to_city
+
+
+@dataclass
+class Forecaster:
+    cfg: Config
+    predict: object  # the jitted apply
+    params: object
+
+    @staticmethod
+    def from_run(run: str | Path) -> Forecaster:
+        from hgcrn_jax.eval import load_model
+
+        cfg, _, trainer, params = load_model(Path(run))
+        return Forecaster(cfg, trainer.predict, params)
+
+    def predict_arrays(self, arrays: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+        """One scenario's schema arrays -> (A, K, F, 2) scenario frame, (A, K) probabilities."""
+        rows = {k: v[None] for k, v in arrays.items()}
+        batch = pack(rows, full_budgets(rows, 1))
+        traj, scores = self.predict(self.params, batch)
+        return np.asarray(traj)[0], softmax(np.asarray(scores, np.float64))[0]
+
+    def forecast(
+        self, scenario_dir: str | Path, all_agents: bool = False
+    ) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+        """Forecasts of the focal and every scored track (every observed agent with
+        ``all_agents``) of a raw AV2 scenario directory, in city coordinates."""
+        scen, lmap = read_scenario_dir(scenario_dir)
+        arrays, _ = build_graph(scen, lmap, self.cfg.graph, source=str(scenario_dir))
+        schema.check(arrays, self.cfg.graph, str(scenario_dir))
+        traj, prob = self.predict_arrays(arrays)
+        city = to_city(traj[None], arrays["origin"][None], arrays["rotation"][None])[0]
+        keep = arrays["agent_mask"] & arrays["agent_valid"][-1]
+        if not all_agents:
+            keep &= arrays["agent_scored"]
+        keep[0] = True  # the focal agent
+        return {str(arrays["agent_track_id"][i]): (city[i], prob[i]) for i in np.nonzero(keep)[0]}
+
+
+def forecast(run: str | Path, scenario_dir: str | Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """One-call form of ``Forecaster.from_run(run).forecast(scenario_dir)``."""
+    return Forecaster.from_run(run).forecast(scenario_dir)

@@ -1,0 +1,69 @@
+"""Forecasts in city coordinates and the AV2 challenge submission file (numpy/pyarrow).
+
+The submission has one row per (scenario_id, track_id, mode) with columns ``scenario_id``,
+``track_id``, ``probability``, ``predicted_trajectory_x`` and ``predicted_trajectory_y``
+(60 floats each); for each (scenario, track) the K probabilities sum to 1.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from hgcrn_jax.fsutil import atomic_path
+
+SUBMISSION_SCHEMA = pa.schema(
+    [
+        ("scenario_id", pa.string()),
+        ("track_id", pa.string()),
+        ("probability", pa.float64()),
+        ("predicted_trajectory_x", pa.list_(pa.float64())),
+        ("predicted_trajectory_y", pa.list_(pa.float64())),
+    ]
+)
+
+
+def to_city(xy: np.ndarray, origin: np.ndarray, rotation: np.ndarray) -> np.ndarray:
+    """Scenario-frame points (S, ..., 2) -> city frame, per scenario origin (S, 2) and
+    rotation (S,): city = R(rotation) @ local + origin."""
+    xy = np.asarray(xy, np.float64)
+    c, s = np.cos(rotation), np.sin(rotation)
+    shape = (len(xy),) + (1,) * (xy.ndim - 2)
+    c, s = c.reshape(shape), s.reshape(shape)
+    x, y = xy[..., 0], xy[..., 1]
+    out = np.stack([c * x - s * y, s * x + c * y], -1)
+    return out + np.asarray(origin, np.float64).reshape(shape + (2,))
+
+
+def to_local(xy: np.ndarray, origin: np.ndarray, rotation: np.ndarray) -> np.ndarray:
+    """The inverse of ``to_city``."""
+    shape = (len(xy),) + (1,) * (np.ndim(xy) - 2)
+    d = np.asarray(xy, np.float64) - np.asarray(origin, np.float64).reshape(shape + (2,))
+    c, s = np.cos(rotation).reshape(shape), np.sin(rotation).reshape(shape)
+    return np.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]], -1)
+
+
+def submission_table(scenario_ids, track_ids, forecasts: np.ndarray, probs: np.ndarray) -> pa.Table:
+    """Rows for N agents: forecasts (N, K, T, 2) in city coordinates, probs (N, K)."""
+    N, K, T, _ = forecasts.shape
+    p = np.asarray(probs, np.float64)
+    p = p / p.sum(-1, keepdims=True)
+    f = forecasts.reshape(N * K, T, 2)
+    return pa.table(
+        {
+            "scenario_id": pa.array(np.repeat(np.asarray(scenario_ids, object), K), pa.string()),
+            "track_id": pa.array(np.repeat(np.asarray(track_ids, object), K), pa.string()),
+            "probability": pa.array(p.reshape(-1)),
+            "predicted_trajectory_x": pa.array(list(f[..., 0]), pa.list_(pa.float64())),
+            "predicted_trajectory_y": pa.array(list(f[..., 1]), pa.list_(pa.float64())),
+        },
+        schema=SUBMISSION_SCHEMA,
+    )
+
+
+def write_submission(path: str | Path, table: pa.Table) -> None:
+    with atomic_path(path) as tmp:
+        pq.write_table(table, tmp)
