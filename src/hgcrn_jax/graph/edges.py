@@ -4,7 +4,6 @@ agent-agent (E3). Lane-lane (E0) is the successor relation of ``lanes.LaneNodes`
 from __future__ import annotations
 
 import numpy as np
-import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
 from hgcrn_jax.graph.lanes import LaneNodes
@@ -39,28 +38,33 @@ def nearest_lanes(coord: np.ndarray, heading: np.ndarray, lanes: LaneNodes, k: i
 def reachable(sources: tuple[np.ndarray, np.ndarray], depth: np.ndarray, lanes: LaneNodes):
     """All lane nodes reachable along E0 from each row's sources within its depth.
 
-    A breadth-first expansion with sparse matrices: it finds exactly the set a depth-limited
-    DFS finds (every node within ``depth`` hops), for all rows at once.
+    A breadth-first expansion over (row, node) keys with the successor lists in CSR form:
+    it finds exactly the set a depth-limited DFS finds (every node within ``depth`` hops),
+    for all rows at once, in a few numpy operations per depth level.
     """
-    n_rows, n = len(depth), lanes.num
-    adj = sp.csr_matrix(
-        (np.ones(lanes.suc.shape[1], np.float32), (lanes.suc[0], lanes.suc[1])), shape=(n, n)
-    )
+    n = lanes.num
+    order = np.argsort(lanes.suc[0], kind="stable")
+    dst = lanes.suc[1][order]
+    indptr = np.searchsorted(lanes.suc[0][order], np.arange(n + 1))
     rows, cols = sources
-    reached = sp.csr_matrix((np.ones(len(rows), np.float32), (rows, cols)), shape=(n_rows, n))
-    reached.data[:] = 1.0
-    frontier = reached
+    visited = np.unique(rows.astype(np.int64) * n + cols)
+    frontier = visited
     for d in range(1, int(depth.max(initial=0)) + 1):
-        active = sp.diags((depth >= d).astype(np.float32))
-        frontier = active @ (frontier @ adj)
-        frontier.data[:] = 1.0
-        frontier = frontier - frontier.multiply(reached)
-        frontier.eliminate_zeros()
-        if frontier.nnz == 0:
+        r, c = np.divmod(frontier, n)
+        active = depth[r] >= d
+        r, c = r[active], c[active]
+        cnt = indptr[c + 1] - indptr[c]
+        if cnt.sum() == 0:
             break
-        reached = reached + frontier
-    r, c = reached.nonzero()
-    return r, c
+        first = np.repeat(indptr[c] - (np.cumsum(cnt) - cnt), cnt)
+        nxt = dst[first + np.arange(cnt.sum())]
+        new = np.unique(np.repeat(r, cnt) * n + nxt)
+        new = new[~np.isin(new, visited, assume_unique=True)]
+        if len(new) == 0:
+            break
+        visited = np.union1d(visited, new)
+        frontier = new
+    return np.divmod(visited, n)
 
 
 def agent_lane_edges(

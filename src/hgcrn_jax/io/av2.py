@@ -114,7 +114,7 @@ def read_scenario(path: str | Path) -> Scenario:
     if not path.is_file():
         raise MissingFileError(path, "scenario parquet is missing")
     try:
-        table = pq.read_table(path)
+        table = pq.read_table(path, use_threads=False)  # threads cost more than they save
     except (pa.ArrowException, OSError) as err:
         raise CorruptFileError(path, f"cannot read parquet ({err})") from err
     missing = [n for n in PARQUET_SCHEMA.names if n not in table.column_names]
@@ -122,12 +122,14 @@ def read_scenario(path: str | Path) -> Scenario:
         raise CorruptFileError(path, f"missing columns {missing}")
     if table.num_rows == 0:
         raise CorruptFileError(path, "no rows")
-    df = table.to_pandas()
 
-    track_col = df["track_id"].astype(str).to_numpy()
+    def col(name: str) -> np.ndarray:
+        return table.column(name).to_numpy(zero_copy_only=False)
+
+    track_col = col("track_id").astype(str)
     codes, uniques = pd.factorize(track_col, sort=False)  # first-appearance order
-    timestep = df["timestep"].to_numpy(np.int64)
-    num_steps = int(df["num_timestamps"].iloc[0])
+    timestep = col("timestep").astype(np.int64)
+    num_steps = int(table.column("num_timestamps")[0].as_py())
     if timestep.min() < 0 or timestep.max() >= num_steps:
         raise InvalidValuesError(path, f"timesteps outside 0..{num_steps - 1}")
     n = len(uniques)
@@ -135,9 +137,9 @@ def read_scenario(path: str | Path) -> Scenario:
     if len(np.unique(flat)) != len(flat):
         raise InvalidValuesError(path, "duplicate (track_id, timestep) rows")
 
-    def dense(col: str) -> np.ndarray:
+    def dense(name: str) -> np.ndarray:
         out = np.zeros(n * num_steps, np.float64)
-        out[flat] = df[col].to_numpy(np.float64)
+        out[flat] = col(name).astype(np.float64)
         return out.reshape(n, num_steps)
 
     valid = np.zeros(n * num_steps, bool)
@@ -153,20 +155,31 @@ def read_scenario(path: str | Path) -> Scenario:
 
     first = np.zeros(n, np.int64)
     first[codes[::-1]] = np.arange(len(codes))[::-1]  # first row of each track
-    object_types = tuple(str(t) for t in df["object_type"].to_numpy()[first])
+    object_types = tuple(str(t) for t in col("object_type")[first])
     unknown = sorted(set(object_types) - set(OBJECT_TYPES))
     if unknown:
         raise UnknownObjectTypeError(path, f"unknown object types {unknown}")
-    categories = df["object_category"].to_numpy(np.int64)[first]
+    categories = col("object_category").astype(np.int64)[first]
 
     track_ids = tuple(str(u) for u in uniques)
-    focal_id = str(df["focal_track_id"].iloc[0])
+    row0 = {
+        k: table.column(k)[0].as_py()
+        for k in (
+            "focal_track_id",
+            "scenario_id",
+            "city",
+            "start_timestamp",
+            "end_timestamp",
+            "map_id",
+            "slice_id",
+        )
+    }
+    focal_id = str(row0["focal_track_id"])
     if focal_id not in track_ids:
         raise MissingFocalTrackError(path, f"focal track {focal_id} has no rows")
-    observed = df["observed"].to_numpy(bool)
+    observed = col("observed").astype(bool)
     num_observed = int(timestep[observed].max()) + 1 if observed.any() else NUM_OBSERVED
     av_index = track_ids.index(AV_TRACK_ID) if AV_TRACK_ID in track_ids else -1
-    row0 = df.iloc[0]
     scen = Scenario(
         scenario_id=str(row0["scenario_id"]),
         city=str(row0["city"]),

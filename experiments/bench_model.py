@@ -1,0 +1,166 @@
+"""Model speed per preset on scenes of realistic size (the embedded data):
+train-step time and scenarios/s, inference latency at batch 1 and 32, compile time, peak
+memory, and model FLOPs per scenario as a share of this machine's measured matmul rate.
+
+FLOPs are counted two ways and both are reported: (a) analytically from the jaxpr, every
+dot_general's 2*M*N*K with a scan's body multiplied by its trip count; (b) XLA's
+``cost_analysis()`` of the compiled step, which counts a scan body once (so it is lower).
+
+    python -m experiments.bench_model [--presets tiny,av1,av2] [--steps 3]
+"""
+
+from __future__ import annotations
+
+import argparse
+import resource
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from experiments.report import write
+from hgcrn_jax import schema
+from hgcrn_jax.config import preset
+from hgcrn_jax.graph.build import build_graph
+from hgcrn_jax.io.av2 import list_scenario_dirs, read_scenario_dir
+from hgcrn_jax.pipeline import fit_edge_budgets, full_budgets, pack, take
+from hgcrn_jax.train import Trainer
+
+
+def matmul_rate(n: int = 2048, reps: int = 10) -> float:
+    """Measured float32 matmul FLOP/s of this machine (XLA on the CPU)."""
+    a = jnp.ones((n, n), jnp.float32)
+    f = jax.jit(lambda x: x @ x)
+    f(a).block_until_ready()
+    t = time.perf_counter()
+    for _ in range(reps):
+        f(a).block_until_ready()
+    return 2 * n**3 * reps / (time.perf_counter() - t)
+
+
+def jaxpr_flops(jaxpr) -> float:
+    """Matmul FLOPs of a (closed) jaxpr, expanding scans by their length."""
+    total = 0.0
+    for eqn in jaxpr.eqns:
+        p = eqn.primitive.name
+        if p == "dot_general":
+            (lc, _), _ = eqn.params["dimension_numbers"]
+            lhs = eqn.invars[0].aval.shape
+            k = np.prod([lhs[i] for i in lc]) if lc else 1
+            total += 2.0 * np.prod(eqn.outvars[0].aval.shape) * k
+        for key, sub in eqn.params.items():
+            mult = eqn.params["length"] if p == "scan" and key == "jaxpr" else 1
+            for j in sub if isinstance(sub, list | tuple) else [sub]:
+                inner = getattr(j, "jaxpr", j)
+                if hasattr(inner, "eqns"):
+                    total += mult * jaxpr_flops(inner)
+    return total
+
+
+def scenes(name: str, n: int, data_root: Path) -> dict[str, np.ndarray]:
+    cfg = preset(name).graph
+    rows = []
+    for d in list_scenario_dirs(data_root)[:n]:
+        scen, lmap = read_scenario_dir(d)
+        rows.append(build_graph(scen, lmap, cfg)[0])
+    return {k: np.stack([r[k] for r in rows]) for k in schema.FIELDS}
+
+
+def timed(f, *args, reps: int) -> float:
+    times = []
+    for _ in range(reps):
+        t = time.perf_counter()
+        jax.block_until_ready(f(*args))
+        times.append(time.perf_counter() - t)
+    return float(np.median(times))
+
+
+def bench(name: str, data: dict[str, np.ndarray], batch: int, steps: int, rate: float) -> dict:
+    cfg = preset(name)
+    budgets = fit_edge_budgets(data, batch)
+    b = pack(take(data, np.arange(batch)), budgets)
+    trainer = Trainer(cfg, 1000)
+    state = trainer.init(b)
+    t = time.perf_counter()
+    state, parts = trainer.train_step(state, b)
+    jax.block_until_ready(parts)
+    compile_s = time.perf_counter() - t
+    times = []
+    for _ in range(steps):
+        t = time.perf_counter()
+        state, parts = trainer.train_step(state, b)
+        jax.block_until_ready(parts)
+        times.append(time.perf_counter() - t)
+    step_s = float(np.median(times))
+
+    def loss(p, batch_):
+        from hgcrn_jax.losses import loss_fn
+
+        return loss_fn(*trainer.model.apply(p, batch_), batch_, cfg.train)[0]
+
+    grad_jaxpr = jax.make_jaxpr(jax.grad(loss))(state["params"], b)
+    flops_step = jaxpr_flops(grad_jaxpr.jaxpr)
+    xla = trainer.train_step.lower(state, b).compile().cost_analysis()
+    xla = xla[0] if isinstance(xla, list) else xla
+    xla_flops = float(xla.get("flops", float("nan"))) if xla else float("nan")
+    one = pack(take(data, np.arange(1)), full_budgets(data, 1))
+    trainer.predict(state["params"], one)  # compile
+    lat1 = timed(trainer.predict, state["params"], one, reps=10)
+    b32 = pack(
+        take(data, np.arange(min(32, len(data["agent_mask"])))),
+        fit_edge_budgets(data, min(32, len(data["agent_mask"]))),
+    )
+    trainer.predict(state["params"], b32)
+    lat32 = timed(trainer.predict, state["params"], b32, reps=3)
+    return {
+        "preset": name,
+        "batch": batch,
+        "hidden": cfg.model.hidden,
+        "gcm layers": cfg.model.num_gcm_layers,
+        "snapshots": cfg.graph.num_snapshots,
+        "agents/scene": float(data["agent_mask"].sum(1).mean()),
+        "lanes/scene": float(data["lane_mask"].sum(1).mean()),
+        "compile s": compile_s,
+        "train step s": step_s,
+        "train scen/s": batch / step_s,
+        "infer b1 ms": 1000 * lat1,
+        "infer b32 ms": 1000 * lat32,
+        "GFLOP/scen (train)": flops_step / batch / 1e9,
+        "XLA GFLOP/step (scan once)": xla_flops / 1e9,
+        "% of matmul rate": 100 * flops_step / step_s / rate,
+        "peak RSS MB": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--data", type=Path, default=Path("data/sim/val"))
+    ap.add_argument("--presets", default="tiny,av1,av2")
+    ap.add_argument("--batch", type=int, default=32)
+    ap.add_argument("--steps", type=int, default=3)
+    args = ap.parse_args(argv)
+    rate = matmul_rate()
+    print(f"measured matmul rate: {rate / 1e9:.1f} GFLOP/s (float32, 2048^2)")
+    rows = []
+    for name in args.presets.split(","):
+        data = scenes(name, max(args.batch, 32), args.data)
+        rows.append(bench(name, data, args.batch, args.steps, rate))
+        print(rows[-1])
+    cols = list(rows[0])
+    write(
+        "model",
+        rows,
+        cols,
+        {
+            "matmul_gflops": rate / 1e9,
+            "reference": "LaneGCN official code on a 2-core CPU: 67 ms "
+            "batch-1 inference, 8.2-8.9 s batch-32 step",
+        },
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,54 @@
+"""Benchmark output: a printed markdown table plus JSON and markdown files."""
+
+from __future__ import annotations
+
+import os
+import platform
+from pathlib import Path
+
+from hgcrn_jax.fsutil import write_bytes_atomic, write_json_atomic
+
+OUT = Path("bench_results")
+
+
+def machine() -> dict:
+    cpu = "unknown"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return {
+        "cpu": cpu,
+        "cores": os.cpu_count(),
+        "python": platform.python_version(),
+        "platform": platform.platform(),
+    }
+
+
+def markdown(rows: list[dict], columns: list[str]) -> str:
+    head = "| " + " | ".join(columns) + " |\n|" + "---|" * len(columns) + "\n"
+    body = "".join("| " + " | ".join(_fmt(r.get(c)) for c in columns) + " |\n" for r in rows)
+    return head + body
+
+
+def _fmt(v) -> str:
+    if isinstance(v, float):
+        return f"{v:.3g}" if abs(v) < 1000 else f"{v:,.0f}"
+    return "" if v is None else str(v)
+
+
+def write(name: str, rows: list[dict], columns: list[str], extra: dict | None = None) -> str:
+    table = markdown(rows, columns)
+    info = {"machine": machine(), **(extra or {}), "rows": rows}
+    write_json_atomic(OUT / f"{name}.json", info)
+    write_bytes_atomic(
+        OUT / f"{name}.md",
+        (
+            f"machine: {info['machine']['cpu']}, {info['machine']['cores']} cores\n\n" + table
+        ).encode(),
+    )
+    print(table)
+    return table
