@@ -34,10 +34,10 @@ MAX_FAILED_RUNS = 4
 DEFAULT_COUNTS = {"train": 3000, "val": 300, "test": 300}
 
 
-def _run_job(args: tuple[str, int, str, float]) -> RunResult | tuple[str, int, str]:
-    network, seed, work, seconds = args
+def _run_job(args: tuple[str, int, str, float, float]) -> RunResult | tuple[str, int, str]:
+    network, seed, work, seconds, warmup = args
     try:
-        return simulate(network, seed, Path(work), seconds)
+        return simulate(network, seed, Path(work), seconds, window=WindowConfig(warmup_s=warmup))
     except Exception as err:  # noqa: BLE001 - a failed run is reported and skipped
         return (network, seed, f"{type(err).__name__}: {err}")
 
@@ -51,6 +51,7 @@ def make_split(
     workers: int,
     seed: int,
     pool: ProcessPoolExecutor | None,
+    warmup: float = WindowConfig().warmup_s,
 ) -> dict:
     """Write ``count`` scenarios of ``split`` under ``out/split``; return its manifest."""
     split_dir = out / split
@@ -89,7 +90,7 @@ def make_split(
                 if all((split_dir / sid).is_dir() for sid in rec["scenario_ids"]):
                     done[(net, s)] = rec
                     continue
-            todo.append((net, s, str(work / split), seconds))
+            todo.append((net, s, str(work / split), seconds, warmup))
         results = pool.map(_run_job, todo) if pool else map(_run_job, todo)
         fresh = {(job[0], job[1]): r for job, r in zip(todo, results)}
         for net, s in batch:
@@ -126,7 +127,7 @@ def make_split(
         "skipped": skipped,
         "sumo_version": sumo_version(),
         "sim_seconds_per_run": seconds,
-        "window": asdict(WindowConfig()),
+        "window": asdict(WindowConfig(warmup_s=warmup)),
     }
 
 
@@ -170,6 +171,12 @@ def main(argv: list[str] | None = None) -> int:
         default=300.0,
         help="simulated seconds per run after the warm-up (300)",
     )
+    ap.add_argument(
+        "--warmup-seconds",
+        type=float,
+        default=WindowConfig().warmup_s,
+        help="simulated seconds before the first window (120)",
+    )
     ap.add_argument("--workers", type=int, default=2, help="parallel SUMO runs (2)")
     ap.add_argument("--seed", type=int, default=0, help="dataset seed (0)")
     args = ap.parse_args(argv)
@@ -186,7 +193,15 @@ def main(argv: list[str] | None = None) -> int:
             if count <= 0:
                 continue
             manifest = make_split(
-                split, count, out, work, args.sim_seconds, args.workers, args.seed, pool
+                split,
+                count,
+                out,
+                work,
+                args.sim_seconds,
+                args.workers,
+                args.seed,
+                pool,
+                args.warmup_seconds,
             )
             manifest["seconds"] = round(time.time() - t0, 1)
             write_json_atomic(out / split / "manifest.json", manifest)

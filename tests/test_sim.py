@@ -125,7 +125,7 @@ def test_split_resumes_without_simulating_again(tiny_sim, tmp_path, monkeypatch)
     res, _ = tiny_sim
     calls = []
 
-    def fake_simulate(network, seed, work, seconds):
+    def fake_simulate(network, seed, work, seconds, window=None):
         calls.append((network, seed))
         return res
 
@@ -142,7 +142,7 @@ def test_split_resumes_without_simulating_again(tiny_sim, tmp_path, monkeypatch)
 def test_failed_run_is_skipped_and_listed(tmp_path, monkeypatch):
     import data_prep.simulate as job
 
-    def broken(network, seed, work, seconds):
+    def broken(network, seed, work, seconds, window=None):
         raise RuntimeError("sumo failed (exit 1)")
 
     monkeypatch.setattr(job, "simulate", broken)

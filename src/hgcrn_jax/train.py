@@ -183,6 +183,7 @@ def train(
     step = int(state["step"])
     if stop_after:
         total = min(total, step + stop_after)
+    res = None
     while step < total:
         epoch, start = meta["epoch"], meta["batch"]
         bar = tqdm(
@@ -235,7 +236,11 @@ def train(
         log(_line(row, res))
     latest.close()
     best.close()
-    final = validate(trainer, state["params"], val, budgets)
+    final = (
+        res
+        if res is not None and not t.eval_max_batches
+        else validate(trainer, state["params"], val, budgets)
+    )
     write_json_atomic(run / "final_val_metrics.json", final)
     return final
 
