@@ -48,3 +48,31 @@ def test_constant_velocity_is_exact_on_a_straight_line():
     six = metrics.summarize(np.repeat(pred[:, 0, None], 6, 1), np.full((1, 6), 1 / 6), truth[None])
     assert six["minFDE@6"] < 1e-9 and six["MR@6"] == 0.0
     np.testing.assert_allclose(six["brier-minFDE@6"], (5 / 6) ** 2)  # six modes, p = 1/6
+
+
+def test_fitted_temperature_sharpens_well_ranked_scores():
+    from hgcrn_jax.evaluation import fit_temperature, softmax
+
+    rng = np.random.default_rng(0)
+    S, A, K, F = 40, 2, 6, 60
+    gt = rng.normal(size=(S, A, F, 2))
+    offsets = rng.uniform(1, 10, size=(S, A, K))
+    forecasts = gt[:, :, None] + offsets[..., None, None]
+    k_star = offsets.argmin(-1)
+    scores = rng.normal(0, 0.05, size=(S, A, K))
+    np.put_along_axis(scores, k_star[..., None], 0.2, axis=-1)  # ranked right, small margin
+    data = {
+        "agent_mask": np.ones((S, A), bool),
+        "agent_valid": np.ones((S, 10, A), bool),
+        "target_valid": np.ones((S, A, F), bool),
+        "agent_scored": np.ones((S, A), bool),
+        "target": gt,
+    }
+    t = fit_temperature(data, forecasts, scores)
+    assert t < 0.5
+
+    def brier(temp):
+        p = softmax(scores / temp)
+        return np.mean((1 - np.take_along_axis(p, k_star[..., None], -1)) ** 2)
+
+    assert brier(t) < 0.5 * brier(1.0)

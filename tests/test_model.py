@@ -288,3 +288,27 @@ def test_config_overrides_are_typed():
     with pytest.raises(ValueError, match="unknown field"):
         override(cfg, ["model.hiden=3"])
     assert replace(cfg, preset="x").graph_hash() == cfg.graph_hash()
+
+
+@pytest.mark.parametrize("kind", ["max_margin", "cross_entropy"])
+def test_score_losses_reward_the_best_mode(kind):
+    from hgcrn_jax.config import TrainConfig
+    from hgcrn_jax.losses import loss_fn
+
+    B, A, K, F = 1, 1, 6, 5
+    target = jnp.zeros((B, A, F, 2))
+    traj = jnp.stack([jnp.full((F, 2), float(k + 1)) for k in range(K)])[None, None]  # k*=0
+    batch = {
+        "target": target,
+        "target_valid": jnp.ones((B, A, F), bool),
+        "agent_mask": jnp.ones((B, A), bool),
+        "agent_valid": jnp.ones((B, 3, A), bool),
+    }
+    cfg = TrainConfig(score_loss=kind)
+    good = jnp.array([[[2.0, 0, 0, 0, 0, 0]]])
+    bad = jnp.array([[[0, 2.0, 0, 0, 0, 0]]])
+    lg = loss_fn(traj, good, batch, cfg)[1]["score"]
+    lb = loss_fn(traj, bad, batch, cfg)[1]["score"]
+    assert float(lg) < float(lb)
+    if kind == "max_margin":
+        assert float(lg) == 0.0  # margin satisfied

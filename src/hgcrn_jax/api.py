@@ -27,20 +27,22 @@ class Forecaster:
     cfg: Config
     predict: object  # the jitted apply
     params: object
+    temperature: float = 1.0  # softmax temperature fitted on validation
 
     @staticmethod
     def from_run(run: str | Path) -> Forecaster:
         from hgcrn_jax.eval import load_model
+        from hgcrn_jax.train import load_temperature
 
         cfg, _, trainer, params = load_model(Path(run))
-        return Forecaster(cfg, trainer.predict, params)
+        return Forecaster(cfg, trainer.predict, params, load_temperature(Path(run)))
 
     def predict_arrays(self, arrays: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
         """One scenario's schema arrays -> (A, K, F, 2) scenario frame, (A, K) probabilities."""
         rows = {k: v[None] for k, v in arrays.items()}
         batch = pack(rows, full_budgets(rows, 1))
         traj, scores = self.predict(self.params, batch)
-        return np.asarray(traj)[0], softmax(np.asarray(scores, np.float64))[0]
+        return np.asarray(traj)[0], softmax(np.asarray(scores, np.float64) / self.temperature)[0]
 
     def forecast(
         self, scenario_dir: str | Path, all_agents: bool = False

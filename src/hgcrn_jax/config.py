@@ -84,6 +84,7 @@ class TrainConfig:
     lambda_reg: float = 1.0
     lambda_score: float = 1.0
     score_margin: float = 0.2
+    score_loss: str = "max_margin"  # the paper's; or "cross_entropy" (HiVT/QCNet style)
     seed: int = 0
     checkpoint_every: int = 200  # steps
     max_steps: int = 0  # 0: no limit beyond epochs

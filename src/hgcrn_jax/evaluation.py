@@ -33,20 +33,38 @@ def predict_split(
     max_batches: int = 0,
     progress=None,
 ) -> tuple[np.ndarray, np.ndarray, int]:
-    """Forecasts (S, A, K, F, 2) and probabilities (S, A, K) for the first scenarios of a
+    """Forecasts (S, A, K, F, 2) and raw scores (S, A, K) for the first scenarios of a
     split (all of them unless ``max_batches``); returns how many were predicted."""
-    trajs, probs = [], []
+    trajs, scores = [], []
     n = 0
     for i, (idx, _, batch) in enumerate(eval_batches(data, budgets)):
         if max_batches and i >= max_batches:
             break
         tr, sc = predict(params, batch)
         trajs.append(np.asarray(tr)[: len(idx)])
-        probs.append(softmax(np.asarray(sc, np.float64))[: len(idx)])
+        scores.append(np.asarray(sc, np.float64)[: len(idx)])
         n += len(idx)
         if progress is not None:
             progress.update(len(idx))
-    return np.concatenate(trajs), np.concatenate(probs), n
+    return np.concatenate(trajs), np.concatenate(scores), n
+
+
+def fit_temperature(
+    data: dict[str, np.ndarray], forecasts: np.ndarray, scores: np.ndarray
+) -> float:
+    """The softmax temperature T minimising the Brier term (1 - p_{k*})^2 over eligible
+    agents (k* = the minimum-FDE mode): probabilities = softmax(scores / T). Ranking, and
+    so every metric but brier-minFDE, does not depend on T."""
+    _, mask = eligible({k: v[: len(forecasts)] for k, v in data.items()})
+    if not mask.any():
+        return 1.0
+    gt = data["target"][: len(forecasts)][mask]
+    fde = np.linalg.norm(forecasts[mask][:, :, -1] - gt[:, None, -1], axis=-1)
+    k = fde.argmin(-1)
+    q = scores[mask]
+    grid = np.exp(np.linspace(np.log(0.02), np.log(50.0), 161))
+    loss = [np.mean((1 - np.take_along_axis(softmax(q / t), k[:, None], -1)) ** 2) for t in grid]
+    return float(grid[int(np.argmin(loss))])
 
 
 def eligible(data: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:

@@ -41,10 +41,15 @@ def loss_fn(
     per_agent = (step_err * sv).sum(-1) / jnp.maximum(sv.sum(-1), 1.0)
     l_reg = (per_agent * w).sum() / n
 
-    q_star = jnp.take_along_axis(scores, k_star[..., None], axis=-1)  # (B, A, 1)
-    margin = jax.nn.relu(scores - q_star + cfg.score_margin)
-    others = 1.0 - jax.nn.one_hot(k_star, K, dtype=traj.dtype)
-    l_score = ((margin * others).sum(-1) / (K - 1) * w).sum() / n
+    if cfg.score_loss == "cross_entropy":
+        logp = jax.nn.log_softmax(scores, axis=-1)
+        per = -jnp.take_along_axis(logp, k_star[..., None], axis=-1)[..., 0]
+    else:  # max-margin, the paper's eq.: mean over k != k* of max(q_k - q_k* + eps, 0)
+        q_star = jnp.take_along_axis(scores, k_star[..., None], axis=-1)  # (B, A, 1)
+        margin = jax.nn.relu(scores - q_star + cfg.score_margin)
+        others = 1.0 - jax.nn.one_hot(k_star, K, dtype=traj.dtype)
+        per = (margin * others).sum(-1) / (K - 1)
+    l_score = (per * w).sum() / n
 
     total = cfg.lambda_goal * l_goal + cfg.lambda_reg * l_reg + cfg.lambda_score * l_score
     return total, {"loss": total, "goal": l_goal, "reg": l_reg, "score": l_score, "agents": n}

@@ -36,6 +36,14 @@ CONFIG_FILE = "config.json"
 BUDGETS_FILE = "edge_budgets.json"
 
 
+def quiet_checkpoint_logs() -> None:
+    """orbax reports every wait for a save through absl at WARNING; keep the console for
+    our own lines."""
+    import absl.logging
+
+    absl.logging.set_verbosity(absl.logging.ERROR)
+
+
 class NonFiniteLossError(RuntimeError):
     """The loss became NaN or infinite; no checkpoint of that state is written."""
 
@@ -183,7 +191,6 @@ def train(
     step = int(state["step"])
     if stop_after:
         total = min(total, step + stop_after)
-    res = None
     while step < total:
         epoch, start = meta["epoch"], meta["batch"]
         bar = tqdm(
@@ -262,6 +269,7 @@ def _line(row: dict, res: dict) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
+    quiet_checkpoint_logs()
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument(
         "--data",
