@@ -24,7 +24,7 @@ from tqdm import tqdm
 from hgcrn_jax import schema
 from hgcrn_jax.config import Config
 from hgcrn_jax.errors import InputError, MissingFileError
-from hgcrn_jax.evaluation import eligible, predict_split, score
+from hgcrn_jax.evaluation import eligible, predict_split, score, softmax
 from hgcrn_jax.fsutil import write_json_atomic
 from hgcrn_jax.graph.build import build_graph
 from hgcrn_jax.io.av2 import list_scenario_dirs, read_scenario_dir
@@ -32,7 +32,14 @@ from hgcrn_jax.metrics import METRIC_COLUMNS, per_agent
 from hgcrn_jax.pipeline import EdgeBudgets, full_budgets, pack
 from hgcrn_jax.shards import MANIFEST, load_split, read_manifest
 from hgcrn_jax.submission import submission_table, to_city, write_submission
-from hgcrn_jax.train import Trainer, _managers, load_run_config, restore
+from hgcrn_jax.train import (
+    Trainer,
+    _managers,
+    load_run_config,
+    load_temperature,
+    quiet_checkpoint_logs,
+    restore,
+)
 
 
 def load_model(run: Path) -> tuple[Config, EdgeBudgets, Trainer, dict]:
@@ -101,14 +108,17 @@ def evaluate(
     if n < budgets.batch_size:  # small inputs: one batch of the input's size, no overflow
         budgets = full_budgets(data, n)
     bar = tqdm(total=n, desc="predict", unit="scen", file=sys.stderr, disable=None)
-    traj, probs, _ = predict_split(trainer.predict, params, data, budgets, progress=bar)
+    traj, scores, _ = predict_split(trainer.predict, params, data, budgets, progress=bar)
     bar.close()
+    temp = load_temperature(run)
+    probs = softmax(scores / temp)
     res = {
         "run": str(run),
         "data": str(data_path),
         "scenarios": n,
         "skipped": skipped,
         "preset": cfg.preset,
+        "softmax_temperature": temp,
         "metrics": score(data, traj, probs),
     }
     city = to_city(traj, data["origin"], data["rotation"])  # (S, A, K, F, 2)

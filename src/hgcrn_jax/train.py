@@ -25,7 +25,7 @@ from tqdm import tqdm
 
 from hgcrn_jax.config import Config, add_config_args, config_from_args
 from hgcrn_jax.errors import SchemaMismatchError
-from hgcrn_jax.evaluation import predict_split, score
+from hgcrn_jax.evaluation import fit_temperature, predict_split, score, softmax
 from hgcrn_jax.fsutil import write_json_atomic
 from hgcrn_jax.losses import loss_fn
 from hgcrn_jax.model.hgcrn import HGCRN
@@ -151,11 +151,34 @@ def prepare_run(run: Path, cfg: Config, train_data: dict[str, np.ndarray]) -> Ed
     return budgets
 
 
+CALIBRATION_FILE = "calibration.json"
+
+
 def validate(
     trainer: Trainer, params, val: dict[str, np.ndarray], budgets: EdgeBudgets, max_batches: int = 0
 ) -> dict[str, dict[str, float]]:
-    traj, probs, _ = predict_split(trainer.predict, params, val, budgets, max_batches)
-    return score(val, traj, probs)
+    traj, scores, _ = predict_split(trainer.predict, params, val, budgets, max_batches)
+    return score(val, traj, softmax(scores))
+
+
+def calibrate(
+    trainer: Trainer, params, val: dict[str, np.ndarray], budgets: EdgeBudgets, run: Path
+) -> dict[str, Any]:
+    """Fit the softmax temperature on validation; report metrics with T = 1 and fitted T."""
+    traj, scores, _ = predict_split(trainer.predict, params, val, budgets)
+    temp = fit_temperature(val, traj, scores)
+    write_json_atomic(run / CALIBRATION_FILE, {"temperature": temp, "fitted_on": "val"})
+    return {
+        "temperature": temp,
+        "uncalibrated": score(val, traj, softmax(scores)),
+        "calibrated": score(val, traj, softmax(scores / temp)),
+    }
+
+
+def load_temperature(run: Path) -> float:
+    """The run's fitted softmax temperature (1 before calibration)."""
+    path = run / CALIBRATION_FILE
+    return float(json.loads(path.read_text())["temperature"]) if path.is_file() else 1.0
 
 
 def train(
@@ -243,12 +266,14 @@ def train(
         log(_line(row, res))
     latest.close()
     best.close()
-    final = (
-        res
-        if res is not None and not t.eval_max_batches
-        else validate(trainer, state["params"], val, budgets)
-    )
+    final = calibrate(trainer, state["params"], val, budgets, run)
     write_json_atomic(run / "final_val_metrics.json", final)
+    before = final["uncalibrated"]["model/focal"].get("brier-minFDE@6", float("nan"))
+    after = final["calibrated"]["model/focal"].get("brier-minFDE@6", float("nan"))
+    log(
+        f"softmax temperature fitted on val: {final['temperature']:.3g} "
+        f"(focal brier-minFDE@6 {before:.2f} -> {after:.2f})"
+    )
     return final
 
 
