@@ -69,6 +69,7 @@ class ModelConfig:
     motion_encoder: bool = True
     gate: str = "sum"  # spatio-temporal gate g(H, M)
     norm: bool = True  # LayerNorm inside the operator (see model.hetero_conv)
+    remat: bool = False  # recompute snapshot activations in the backward pass (memory)
 
 
 @dataclass(frozen=True)
@@ -117,7 +118,7 @@ class Config:
 
 
 PRESETS: dict[str, Config] = {
-    "av2": Config("av2"),
+    "av2": Config("av2", model=ModelConfig(remat=True)),
     "av1": Config(
         "av1",
         graph=GraphConfig(num_observed=20, num_future=30, max_agents=64, max_e1=768, max_e3=1024),

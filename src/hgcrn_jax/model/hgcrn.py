@@ -95,9 +95,13 @@ class HGCRN(nn.Module):
                 (g.lane_coord, g.e0),
             )
         else:
+            # remat: keep only each snapshot's carry for the backward pass and recompute the
+            # rest, trading ~1/3 more compute for activation memory that no longer grows
+            # with P x layers (what batch 128 at the av2 preset needs)
+            step_cls = nn.remat(SnapshotStep, prevent_cse=False) if cfg.remat else SnapshotStep
             if cfg.recurrent:
                 scan = nn.scan(
-                    SnapshotStep,
+                    step_cls,
                     variable_broadcast="params",
                     split_rngs={"params": False},
                     in_axes=(0, nn.broadcast),
@@ -105,7 +109,7 @@ class HGCRN(nn.Module):
                 )
             else:
                 scan = nn.scan(
-                    SnapshotStep,
+                    step_cls,
                     variable_axes={"params": 0},
                     split_rngs={"params": True},
                     in_axes=(0, nn.broadcast),
