@@ -36,7 +36,8 @@ train: $(PROC)/$(PRESET)/test/manifest.json | $(STAMP)
 	$(BIN)/python -m hgcrn_jax.train --data $(PROC)/$(PRESET) --preset $(PRESET) --run-dir $(RUN) $(TRAIN_ARGS)
 
 eval: | $(STAMP)
-	$(BIN)/python -m hgcrn_jax.eval --checkpoint $(RUN) --data $(PROC)/$(PRESET)/test
+	$(BIN)/python -m hgcrn_jax.eval --checkpoint $(RUN) --data $(PROC)/$(PRESET) --split test \
+		--plot-dir $(RUN)/figures --submission $(RUN)/submission_test.parquet
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q

@@ -103,18 +103,21 @@ def make_split(
                     tqdm.write(f"skipped run {net} seed {s}: {res[2]}", file=sys.stderr)
                     failures += 1
                     continue
-                failures = 0
-                rec = _write_run(
-                    res, split_dir, min(per_net_cap - per_net[net], count - written), skipped
-                )
+                cap = min(per_net_cap - per_net[net], count - written)
+                rec = _write_run(res, split_dir, cap, skipped)
                 write_json_atomic(runs_dir / f"{net}-{s}.json", rec)
+                # a run that yields nothing (too little traffic) counts towards giving up
+                failures = 0 if rec["scenario_ids"] or cap <= 0 else failures + 1
             take = rec["scenario_ids"][: max(0, count - written)]
             per_net[net] += len(take)
             written += len(take)
             bar.update(len(take))
             runs.append({"network": net, "seed": s, "scenarios": len(take), "stats": rec["stats"]})
         if failures >= MAX_FAILED_RUNS:
-            tqdm.write(f"{split}: {failures} runs failed in a row, giving up", file=sys.stderr)
+            tqdm.write(
+                f"{split}: {failures} runs in a row failed or yielded no scenario, giving up",
+                file=sys.stderr,
+            )
             break
     bar.close()
     return {

@@ -312,3 +312,26 @@ def test_score_losses_reward_the_best_mode(kind):
     assert float(lg) < float(lb)
     if kind == "max_margin":
         assert float(lg) == 0.0  # margin satisfied
+
+
+def test_non_finite_loss_stops_with_the_step_and_no_checkpoint(tiny_processed, tmp_path):
+    import json as _json
+    import shutil as _shutil
+
+    from hgcrn_jax.shards import read_manifest, read_shard, write_shard
+    from hgcrn_jax.train import NonFiniteLossError, train
+
+    root = tmp_path / "data"
+    for split in ("train", "val"):
+        _shutil.copytree(tiny_processed / split, root / split)
+    m = read_manifest(root / "train")
+    for name in m["shards"]:
+        arr = read_shard(root / "train" / name, SMALL.graph)
+        arr["target"][:] = np.nan  # a corrupted input reaching the loss
+        rows = [{k: v[i] for k, v in arr.items()} for i in range(len(arr["scenario_id"]))]
+        write_shard(root / "train" / name, rows, SMALL.graph)
+    (root / "train" / "manifest.json").write_text(_json.dumps(m))
+    run = tmp_path / "run"
+    with pytest.raises(NonFiniteLossError, match=r"step 1 \(epoch 1, batch 0\)"):
+        train(SMALL, root, run, log=lambda *_: None)
+    assert not any((run / "checkpoints").glob("[0-9]*")), "a NaN state was checkpointed"

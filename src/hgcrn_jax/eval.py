@@ -190,7 +190,14 @@ def main(argv: list[str] | None = None) -> int:
         "--data",
         type=Path,
         required=True,
-        help="a preprocessed split (with manifest.json), or a raw AV2 split or scenario directory",
+        help="a preprocessed split (with manifest.json), or a raw AV2 split or scenario "
+        "directory; with --split, the dataset root that holds the split",
+    )
+    ap.add_argument(
+        "--split",
+        default=None,
+        help="split folder below --data (train, val, test), e.g. --data data/processed/tiny "
+        "--split test",
     )
     ap.add_argument(
         "--out",
@@ -218,6 +225,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--max-plots", type=int, default=10, help="at most this many figures (10)")
     args = ap.parse_args(argv)
     try:
+        data = args.data / args.split if args.split else args.data
+        if args.split and not data.is_dir():
+            raise MissingFileError(data, f"no split {args.split!r} below {args.data}")
+        args.data = data
         res = evaluate(
             args.checkpoint,
             args.data,

@@ -24,7 +24,8 @@ def shard_name(i: int) -> str:
 def write_shard(path: Path, rows: list[dict[str, np.ndarray]], cfg: GraphConfig) -> None:
     """Stack ``rows`` (each one scenario) and write them atomically."""
     if rows:
-        arrays = {k: np.stack([r[k] for r in rows]) for k in schema.FIELDS}
+        want = schema.shapes(cfg)
+        arrays = {k: np.stack([r[k] for r in rows]).astype(want[k][1]) for k in schema.FIELDS}
     else:
         arrays = {k: np.zeros((0, *shape), dt) for k, (shape, dt) in schema.shapes(cfg).items()}
     with atomic_path(path) as tmp, open(tmp, "wb") as fh:
