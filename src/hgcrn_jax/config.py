@@ -142,7 +142,7 @@ PRESETS: dict[str, Config] = {
             max_map_edges=352,
         ),
         model=ModelConfig(hidden=32, num_gcm_layers=2),
-        train=TrainConfig(batch_size=32, epochs=10, lr=2e-3, warmup_steps=50, checkpoint_every=100),
+        train=TrainConfig(batch_size=32, epochs=8, lr=2e-3, warmup_steps=50, checkpoint_every=100),
     ),
 }
 
