@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from data_prep.pool import worker_context
 from hgcrn_jax import schema
 from hgcrn_jax.config import Config, GraphConfig, add_config_args, config_from_args
 from hgcrn_jax.errors import InputError
@@ -88,7 +89,7 @@ def preprocess_split(
     )
     jobs = [(chunks[i], cfg.graph, str(out_dir / names[i])) for i in todo]
     if workers > 1 and len(jobs) > 1:
-        with ProcessPoolExecutor(workers) as pool:
+        with ProcessPoolExecutor(workers, mp_context=worker_context()) as pool:
             for rec in pool.map(_job, jobs):
                 bar.update(len(rec["scenario_ids"]) + len(rec["skipped"]))
     else:

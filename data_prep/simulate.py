@@ -22,6 +22,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
+from data_prep.pool import worker_context
 from hgcrn_jax.errors import InputError
 from hgcrn_jax.fsutil import write_json_atomic
 from hgcrn_jax.io.av2 import write_scenario_dir
@@ -189,7 +190,9 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.time()
     for name in {n for nets in SPLIT_NETWORKS.values() for n in nets}:
         prepare_network(NETWORKS[name].path(), work / "networks" / f"{name}.net.xml")
-    pool = ProcessPoolExecutor(args.workers) if args.workers > 1 else None
+    pool = (
+        ProcessPoolExecutor(args.workers, mp_context=worker_context()) if args.workers > 1 else None
+    )
     try:
         for split in ("train", "val", "test"):
             count = getattr(args, split)
