@@ -5,6 +5,7 @@ memory, and model FLOPs per scenario as a share of this machine's measured matmu
 FLOPs are counted two ways and both are reported: (a) analytically from the jaxpr, every
 dot_general's 2*M*N*K with a scan's body multiplied by its trip count; (b) XLA's
 ``cost_analysis()`` of the compiled step, which counts a scan body once (so it is lower).
+With remat, "model" FLOPs leave out the recomputed forward pass; "executed" count it.
 
     python -m experiments.bench_model [--presets tiny,av1,av2] [--steps 3]
 """
@@ -14,6 +15,7 @@ from __future__ import annotations
 import argparse
 import resource
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import jax
@@ -25,6 +27,7 @@ from hgcrn_jax import schema
 from hgcrn_jax.config import preset
 from hgcrn_jax.graph.build import build_graph
 from hgcrn_jax.io.av2 import list_scenario_dirs, read_scenario_dir
+from hgcrn_jax.model.hgcrn import HGCRN
 from hgcrn_jax.pipeline import fit_edge_budgets, full_budgets, pack, take
 from hgcrn_jax.train import Trainer
 
@@ -34,10 +37,13 @@ def matmul_rate(n: int = 2048, reps: int = 10) -> float:
     a = jnp.ones((n, n), jnp.float32)
     f = jax.jit(lambda x: x @ x)
     f(a).block_until_ready()
-    t = time.perf_counter()
-    for _ in range(reps):
-        f(a).block_until_ready()
-    return 2 * n**3 * reps / (time.perf_counter() - t)
+    best = 0.0
+    for _ in range(3):  # best of three: the rate this machine can sustain
+        t = time.perf_counter()
+        for _ in range(reps):
+            f(a).block_until_ready()
+        best = max(best, 2 * n**3 * reps / (time.perf_counter() - t))
+    return best
 
 
 def jaxpr_flops(jaxpr) -> float:
@@ -100,8 +106,18 @@ def bench(name: str, data: dict[str, np.ndarray], batch: int, steps: int, rate: 
 
         return loss_fn(*trainer.model.apply(p, batch_), batch_, cfg.train)[0]
 
-    grad_jaxpr = jax.make_jaxpr(jax.grad(loss))(state["params"], b)
-    flops_step = jaxpr_flops(grad_jaxpr.jaxpr)
+    executed = jaxpr_flops(jax.make_jaxpr(jax.grad(loss))(state["params"], b).jaxpr)
+    if cfg.model.remat:  # model FLOPs exclude the forward pass that remat recomputes
+        plain = HGCRN(replace(cfg.model, remat=False), cfg.graph)
+
+        def plain_loss(p, batch_):
+            from hgcrn_jax.losses import loss_fn
+
+            return loss_fn(*plain.apply(p, batch_), batch_, cfg.train)[0]
+
+        flops_step = jaxpr_flops(jax.make_jaxpr(jax.grad(plain_loss))(state["params"], b).jaxpr)
+    else:
+        flops_step = executed
     xla = trainer.train_step.lower(state, b).compile().cost_analysis()
     xla = xla[0] if isinstance(xla, list) else xla
     xla_flops = float(xla.get("flops", float("nan"))) if xla else float("nan")
@@ -127,9 +143,12 @@ def bench(name: str, data: dict[str, np.ndarray], batch: int, steps: int, rate: 
         "train scen/s": batch / step_s,
         "infer b1 ms": 1000 * lat1,
         "infer b32 ms": 1000 * lat32,
+        "remat": cfg.model.remat,
         "GFLOP/scen (train)": flops_step / batch / 1e9,
+        "executed GFLOP/scen": executed / batch / 1e9,
         "XLA GFLOP/step (scan once)": xla_flops / 1e9,
         "% of matmul rate": 100 * flops_step / step_s / rate,
+        "% executed": 100 * executed / step_s / rate,
         "peak RSS MB": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
     }
 

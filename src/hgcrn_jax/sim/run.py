@@ -8,7 +8,7 @@ from pathlib import Path
 
 from hgcrn_jax.sim.catalog import NETWORKS
 from hgcrn_jax.sim.network import read_network
-from hgcrn_jax.sim.scenarios import SimScenario, WindowConfig, window_scenarios
+from hgcrn_jax.sim.scenarios import RunInfo, SimScenario, WindowConfig, window_scenarios
 from hgcrn_jax.sim.traffic import load_tracks, make_demand, prepare_network, run_sumo
 
 
@@ -40,7 +40,8 @@ def simulate(
     fcd = run_sumo(prepared, routes, work, seed, end)
     tracks = load_tracks(fcd)
     sumo_net = _network_cache(prepared)
-    scen = list(window_scenarios(tracks, sumo_net, net.city, network, seed, window, net.map_id))
+    info = RunInfo(net.city, network, seed, net.map_id)
+    scen = list(window_scenarios(tracks, sumo_net, info, window))
     stats = {"agents": len(tracks.ids), "removed": tracks.removed, "scenarios": len(scen)}
     if not keep_work:
         shutil.rmtree(work)

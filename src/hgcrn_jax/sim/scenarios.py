@@ -53,7 +53,30 @@ class SimScenario:
     source: dict  # network, seed, window start, SUMO ids of focal and AV
 
 
-def _dense_window(tracks: Tracks, lo: int, hi: int, t0: int, T: int):
+@dataclass(frozen=True)
+class Window:
+    """The agents present in one window of T steps, dense over time."""
+
+    t0: int  # first simulation step
+    agents: np.ndarray  # (n,) indices into Tracks.ids
+    xy: np.ndarray  # (n, T, 2)
+    heading: np.ndarray  # (n, T)
+    speed: np.ndarray  # (n, T)
+    valid: np.ndarray  # (n, T)
+
+
+@dataclass(frozen=True)
+class RunInfo:
+    """Where a simulation's scenarios come from."""
+
+    city: str
+    network: str
+    seed: int
+    map_id: int = 0
+
+
+def dense_window(tracks: Tracks, t0: int, T: int) -> Window:
+    lo, hi = np.searchsorted(tracks.step, [t0, t0 + T])
     agents = np.unique(tracks.agent[lo:hi])
     col = np.searchsorted(agents, tracks.agent[lo:hi])
     tt = tracks.step[lo:hi] - t0
@@ -66,29 +89,23 @@ def _dense_window(tracks: Tracks, lo: int, hi: int, t0: int, T: int):
     hd[col, tt] = tracks.heading[lo:hi]
     sp[col, tt] = tracks.speed[lo:hi]
     valid[col, tt] = True
-    return agents, xy, hd, sp, valid
+    return Window(t0, agents, xy, hd, sp, valid)
 
 
 def window_scenarios(
-    tracks: Tracks,
-    net: SumoNetwork,
-    city: str,
-    network_name: str,
-    seed: int,
-    cfg: WindowConfig = WindowConfig(),
-    map_id: int = 0,
+    tracks: Tracks, net: SumoNetwork, run: RunInfo, cfg: WindowConfig = WindowConfig()
 ) -> Iterator[SimScenario]:
     """Yield the scenarios of one simulation, window by window, deterministically."""
     T, obs = cfg.num_steps, cfg.num_observed
-    rng = np.random.default_rng(seed)
+    rng = np.random.default_rng(run.seed)
     first = int(round(cfg.warmup_s / STEP))
     last = int(tracks.step.max()) + 1 if len(tracks.step) else 0
     kinds = np.array(tracks.kinds)
     for t0 in range(first, last - T + 1, T):
-        lo, hi = np.searchsorted(tracks.step, [t0, t0 + T])
-        agents, xy, hd, sp, valid = _dense_window(tracks, lo, hi, t0, T)
+        win = dense_window(tracks, t0, T)
+        xy, valid = win.xy, win.valid
         full = valid.all(1)
-        kind = kinds[agents]
+        kind = kinds[win.agents]
         path = np.linalg.norm(np.diff(xy, axis=1), axis=2).sum(1)
         cand = np.nonzero(full & np.isin(kind, VEHICLE_CLASSES) & (path >= cfg.min_focal_path))[0]
         cand = cand[rng.permutation(len(cand))]
@@ -109,48 +126,23 @@ def window_scenarios(
             members = np.nonzero(d_any < cfg.agent_radius)[0]
             members = np.concatenate([[f], members[members != f]])
             chosen.append(here)
-            yield _make(
-                tracks,
-                net,
-                agents,
-                members,
-                f,
-                av,
-                xy,
-                hd,
-                sp,
-                valid,
-                dist_now,
-                t0,
-                city,
-                network_name,
-                seed,
-                cfg,
-                map_id,
-            )
+            yield _make(tracks, net, win, members, av, dist_now, run, cfg)
 
 
 def _make(
-    tracks,
-    net,
-    agents,
-    members,
-    f,
-    av,
-    xy,
-    hd,
-    sp,
-    valid,
-    dist_now,
-    t0,
-    city,
-    network_name,
-    seed,
+    tracks: Tracks,
+    net: SumoNetwork,
+    win: Window,
+    members: np.ndarray,
+    av: int,
+    dist_now: np.ndarray,
+    run: RunInfo,
     cfg: WindowConfig,
-    map_id: int,
 ) -> SimScenario:
-    kinds = [tracks.kinds[agents[m]] for m in members]
-    full = valid[members].all(1)
+    """One scenario: ``members`` are window rows, the focal agent first; ``av`` a row."""
+    f, t0 = int(members[0]), win.t0
+    kinds = [tracks.kinds[win.agents[m]] for m in members]
+    full = win.valid[members].all(1)
     cats = np.where(full, UNSCORED_TRACK, TRACK_FRAGMENT).astype(np.int64)
     scored = full & (dist_now[members] < cfg.scored_radius)
     cats[scored] = SCORED_TRACK
@@ -158,21 +150,21 @@ def _make(
     av_pos = int(np.nonzero(members == av)[0][0])
     cats[av_pos] = UNSCORED_TRACK
     track_ids = tuple(
-        "AV" if i == av_pos else str(100000 + int(agents[m])) for i, m in enumerate(members)
+        "AV" if i == av_pos else str(100000 + int(win.agents[m])) for i, m in enumerate(members)
     )
-    pos = np.round(xy[members], 3)
-    head = hd[members]
-    vel = sp[members, :, None] * np.stack([np.cos(head), np.sin(head)], -1)
-    v = valid[members]
+    pos = np.round(win.xy[members], 3)
+    head = win.heading[members]
+    vel = win.speed[members, :, None] * np.stack([np.cos(head), np.sin(head)], -1)
+    v = win.valid[members]
     pos[~v] = 0.0
     head = np.where(v, head, 0.0)
     vel[~v] = 0.0
-    key = f"{network_name}/{seed}/{t0}/{tracks.ids[agents[f]]}"
-    sid = str(uuid.uuid5(NAMESPACE, key))
+    focal_id = tracks.ids[win.agents[f]]
+    sid = str(uuid.uuid5(NAMESPACE, f"{run.network}/{run.seed}/{t0}/{focal_id}"))
     start_ns = int(round(t0 * STEP * 1e9))
     scen = Scenario(
         scenario_id=sid,
-        city=city,
+        city=run.city,
         track_ids=track_ids,
         object_types=tuple(AGENT_CLASSES[k].av2_type for k in kinds),
         categories=cats,
@@ -185,16 +177,21 @@ def _make(
         num_observed=cfg.num_observed,
         start_timestamp_ns=start_ns,
         end_timestamp_ns=start_ns + int((cfg.num_steps - 1) * STEP * 1e9),
-        map_id=map_id,
-        slice_id=f"{network_name}-seed{seed}",
+        map_id=run.map_id,
+        slice_id=f"{run.network}-seed{run.seed}",
     )
-    center = xy[f, cfg.num_observed - 1]
-    lmap = net.crop(center, cfg.map_radius, extra=xy[f], extra_radius=cfg.map_path_margin)
+    focal_xy = win.xy[f]
+    lmap = net.crop(
+        focal_xy[cfg.num_observed - 1],
+        cfg.map_radius,
+        extra=focal_xy,
+        extra_radius=cfg.map_path_margin,
+    )
     src = {
-        "network": network_name,
-        "seed": seed,
+        "network": run.network,
+        "seed": run.seed,
         "window_start_s": round(t0 * STEP, 1),
-        "focal_sumo_id": tracks.ids[agents[f]],
-        "av_sumo_id": tracks.ids[agents[av]],
+        "focal_sumo_id": focal_id,
+        "av_sumo_id": tracks.ids[win.agents[av]],
     }
     return SimScenario(scen, lmap, src)
