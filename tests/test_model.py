@@ -335,3 +335,34 @@ def test_non_finite_loss_stops_with_the_step_and_no_checkpoint(tiny_processed, t
     with pytest.raises(NonFiniteLossError, match=r"step 1 \(epoch 1, batch 0\)"):
         train(SMALL, root, run, log=lambda *_: None)
     assert not any((run / "checkpoints").glob("[0-9]*")), "a NaN state was checkpointed"
+
+
+@pytest.mark.parametrize(
+    "switch",
+    [
+        "model.heterogeneous=false",
+        "model.dynamic=false",
+        "model.recurrent=false",
+        "model.motion_encoder=false",
+        "model.remat=true",
+        "model.gate=max",
+    ],
+)
+def test_ablation_variants_run(trainer_and_data, switch):
+    from hgcrn_jax.model.hgcrn import HGCRN
+
+    _, data, budgets = trainer_and_data
+    cfg = override(SMALL, [switch])
+    model = HGCRN(cfg.model, cfg.graph)
+    batch = _batch(data, budgets)
+    params = jax.jit(model.init)(jax.random.key(0), batch)
+    traj, scores = jax.jit(model.apply)(params, batch)
+    assert bool(jnp.all(jnp.isfinite(traj))) and bool(jnp.all(jnp.isfinite(scores)))
+    p = params["params"]
+    if switch == "model.dynamic=false":
+        assert "static" in p and "encoder" not in p
+    if switch == "model.recurrent=false":  # one GCM per snapshot: a leading P axis
+        leaf = jax.tree.leaves(p["encoder"])[0]
+        assert leaf.shape[0] == SMALL.graph.num_snapshots
+    if switch == "model.motion_encoder=false":
+        assert "motion_encoder" not in p and "state_embed" in p
