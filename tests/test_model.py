@@ -195,13 +195,13 @@ def test_training_steps_reduce_the_loss_and_compile_once(trainer_and_data):
 def test_checkpoint_restore_gives_an_identical_next_step(trainer_and_data, tmp_path):
     import orbax.checkpoint as ocp
 
-    from hgcrn_jax.train import _managers, restore, save
+    from hgcrn_jax.train import checkpoint_managers, restore, save
 
     trainer, data, budgets = trainer_and_data
     batch = _batch(data, budgets)
     state = trainer.init(batch)
     state, _ = trainer.train_step(state, batch)
-    latest, _ = _managers(tmp_path)
+    latest, _ = checkpoint_managers(tmp_path)
     save(latest, state, {"epoch": 0, "batch": 1, "best": None})
     abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, state)
     restored, meta = restore(latest, abstract)

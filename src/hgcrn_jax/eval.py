@@ -34,7 +34,7 @@ from hgcrn_jax.shards import MANIFEST, load_split, read_manifest
 from hgcrn_jax.submission import submission_table, to_city, write_submission
 from hgcrn_jax.train import (
     Trainer,
-    _managers,
+    checkpoint_managers,
     load_run_config,
     load_temperature,
     quiet_checkpoint_logs,
@@ -48,7 +48,7 @@ def load_model(run: Path) -> tuple[Config, EdgeBudgets, Trainer, dict]:
         raise MissingFileError(run / "config.json", "not a training run directory")
     cfg, budgets = load_run_config(run)
     trainer = Trainer(cfg, 1)
-    latest, best = _managers(run)
+    latest, best = checkpoint_managers(run)
     mngr = best if best.latest_step() is not None else latest
     if mngr.latest_step() is None:
         raise MissingFileError(run / "checkpoints", "the run has no checkpoint yet")

@@ -57,10 +57,9 @@ def fit_edge_budgets(data: dict[str, np.ndarray], batch_size: int) -> EdgeBudget
     return EdgeBudgets(batch_size, **out)
 
 
-def full_budgets(data_or_cfg_shapes: dict[str, np.ndarray], batch_size: int) -> EdgeBudgets:
+def full_budgets(data: dict[str, np.ndarray], batch_size: int) -> EdgeBudgets:
     """Budgets that never overflow (B x the per-scenario budget)."""
-    d = data_or_cfg_shapes
-    return EdgeBudgets(batch_size, *(batch_size * d[f + "_mask"].shape[-1] for f in EDGE_FIELDS))
+    return EdgeBudgets(batch_size, *(batch_size * data[f + "_mask"].shape[-1] for f in EDGE_FIELDS))
 
 
 def _pack_edges(

@@ -92,7 +92,7 @@ class Trainer:
         return {"params": params, "opt_state": opt_state, "step": state["step"] + 1}, parts
 
 
-def _managers(run: Path) -> tuple[ocp.CheckpointManager, ocp.CheckpointManager]:
+def checkpoint_managers(run: Path) -> tuple[ocp.CheckpointManager, ocp.CheckpointManager]:
     latest = ocp.CheckpointManager(
         (run / "checkpoints").absolute(),
         options=ocp.CheckpointManagerOptions(max_to_keep=2, create=True),
@@ -202,7 +202,7 @@ def train(
     trainer = Trainer(cfg, total)
     first = pack(take(tr, np.arange(t.batch_size)), budgets)
     state = trainer.init(first)
-    latest, best = _managers(run)
+    latest, best = checkpoint_managers(run)
     meta = {"epoch": 0, "batch": 0, "best": None}
     if latest.latest_step() is not None:
         state, meta = restore(latest, jax.tree.map(ocp.utils.to_shape_dtype_struct, state))
