@@ -77,7 +77,6 @@ FIELDS: dict[str, Field] = {
 
 
 HOST_ONLY = ("scenario_id", "agent_track_id")  # strings: kept on the host, never sent to JAX
-DEVICE_FIELDS = tuple(k for k in FIELDS if k not in HOST_ONLY)
 
 
 def dims(cfg: GraphConfig) -> dict[str, int]:
