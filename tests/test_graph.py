@@ -14,7 +14,7 @@ from scenes import lane, moving_agents, scenario, straight_road
 from hgcrn_jax import schema
 from hgcrn_jax.config import preset
 from hgcrn_jax.graph.build import build_graph
-from hgcrn_jax.graph.edges import dfs_depth, mean_gap, nearest_lanes
+from hgcrn_jax.graph.edges import dfs_depth, mean_gap, nearest_lanes, snapshot_speed
 from hgcrn_jax.graph.frame import Frame
 from hgcrn_jax.graph.lanes import lane_nodes
 from hgcrn_jax.io import av2
@@ -85,11 +85,7 @@ def test_e1_avoids_opposing_lanes_and_is_the_depth_limited_search():
         valid = arr["agent_valid"][p, :n]
         coord = arr["agent_state"][p, :n, :2].astype(float)
         head = np.arctan2(arr["agent_state"][p, :n, 5], arr["agent_state"][p, :n, 4])
-        speed = (
-            np.linalg.norm(arr["agent_disp"][p, :n], axis=-1).sum(-1)
-            / np.maximum(arr["agent_disp_valid"][p, :n].sum(-1), 1)
-            / 0.1
-        )
+        speed = snapshot_speed(arr["agent_disp"][p, :n], arr["agent_disp_valid"][p, :n])
         depth = dfs_depth(speed, CFG.horizon_s, gap, CFG.min_depth, CFG.max_depth)
         rows, nn = nearest_lanes(coord, head, nodes, CFG.k_nearest)
         for a in range(n):

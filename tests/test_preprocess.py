@@ -104,3 +104,24 @@ def test_worker_pool_gives_the_same_shards(split, tmp_path):
     assert manifest["schema_version"] == schema.SCHEMA_VERSION
     assert manifest["graph_hash"] == CFG.graph_hash()
     shutil.rmtree(tmp_path / "a")
+
+
+def test_packing_keeps_every_edge_within_budget_and_counts_the_rest(split, tmp_path):
+    from hgcrn_jax.pipeline import EdgeBudgets, full_budgets, pack
+
+    prep.preprocess_split(split, tmp_path / "p", CFG, shard_size=8, workers=1)
+    data = load_split(tmp_path / "p", CFG.graph, CFG.graph_hash())
+    B = len(data["agent_mask"])
+    full = pack(data, full_budgets(data, B))
+    assert int(full["overflow"]) == 0
+    assert full["e1_mask"].sum() == data["e1_mask"].sum()
+    # global indices: scenario b's agents are b*A .. b*A+A-1; padding is the sentinel B*A
+    A = CFG.graph.max_agents
+    src = full["e1"][:, 0][full["e1_mask"]]
+    assert src.max() < B * A and np.all(full["e1"][:, 0][~full["e1_mask"]] == B * A)
+    tight = EdgeBudgets(B, e0=50, e1=30, e3=10, map_edges=20)
+    packed = pack(data, tight)
+    kept = sum(int(packed[f + "_mask"].sum()) for f in ("e0", "e1", "e3", "map_edges"))
+    total = sum(int(data[f + "_mask"].sum()) for f in ("e0", "e1", "e3", "map_edges"))
+    assert kept + int(packed["overflow"]) == total and int(packed["overflow"]) > 0
+    assert packed["e1"].shape == (CFG.graph.num_snapshots, 2, 30)

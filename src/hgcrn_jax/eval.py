@@ -108,7 +108,7 @@ def evaluate(
     if n < budgets.batch_size:  # small inputs: one batch of the input's size, no overflow
         budgets = full_budgets(data, n)
     bar = tqdm(total=n, desc="predict", unit="scen", file=sys.stderr, disable=None)
-    traj, scores, _ = predict_split(trainer.predict, params, data, budgets, progress=bar)
+    traj, scores, dropped = predict_split(trainer.predict, params, data, budgets, progress=bar)
     bar.close()
     temp = load_temperature(run)
     probs = softmax(scores / temp)
@@ -119,6 +119,7 @@ def evaluate(
         "skipped": skipped,
         "preset": cfg.preset,
         "softmax_temperature": temp,
+        "edges_dropped_by_batch_budgets": dropped,
         "metrics": score(data, traj, probs),
     }
     city = to_city(traj, data["origin"], data["rotation"])  # (S, A, K, F, 2)

@@ -34,19 +34,20 @@ def predict_split(
     progress=None,
 ) -> tuple[np.ndarray, np.ndarray, int]:
     """Forecasts (S, A, K, F, 2) and raw scores (S, A, K) for the first scenarios of a
-    split (all of them unless ``max_batches``); returns how many were predicted."""
+    split (all of them unless ``max_batches``), and how many edges the batch budgets
+    dropped (0 unless a batch was larger than the training split's fit)."""
     trajs, scores = [], []
-    n = 0
-    for i, (idx, _, batch) in enumerate(eval_batches(data, budgets)):
+    dropped = 0
+    for i, (idx, batch) in enumerate(eval_batches(data, budgets)):
         if max_batches and i >= max_batches:
             break
         tr, sc = predict(params, batch)
         trajs.append(np.asarray(tr)[: len(idx)])
         scores.append(np.asarray(sc, np.float64)[: len(idx)])
-        n += len(idx)
+        dropped += int(batch["overflow"])
         if progress is not None:
             progress.update(len(idx))
-    return np.concatenate(trajs), np.concatenate(scores), n
+    return np.concatenate(trajs), np.concatenate(scores), dropped
 
 
 def fit_temperature(

@@ -33,9 +33,6 @@ class EdgeBudgets:
     e3: int
     map_edges: int
 
-    def as_dict(self) -> dict[str, int]:
-        return {"e0": self.e0, "e1": self.e1, "e3": self.e3, "map_edges": self.map_edges}
-
 
 def _round(x: float) -> int:
     return int(np.ceil(max(x, 1.0) / ROUND) * ROUND)
@@ -89,36 +86,37 @@ def _pack_edges(
 
 
 def pack(rows: dict[str, np.ndarray], budgets: EdgeBudgets) -> dict[str, np.ndarray]:
-    """Scenario-stacked arrays (B, ...) -> a packed batch for the model."""
+    """Scenario-stacked arrays (B, ...) -> a packed batch for the model. ``overflow`` holds
+    the number of edges dropped because the batch exceeded its budgets."""
     B, P, A = rows["agent_valid"].shape
     L = rows["lane_mask"].shape[1]
     Na, Nl = B * A, B * L
+    # relation -> (per-scenario offsets of source and target, global sentinels)
+    sides = {
+        "e0": ((L, L), (Nl, Nl)),
+        "e1": ((A, L), (Na, Nl)),
+        "e3": ((A, A), (Na, Na)),
+        "map_edges": ((L, L), (Nl, Nl)),
+    }
     out = {
         k: v
         for k, v in rows.items()
         if k not in schema.HOST_ONLY and k.split("_mask")[0] not in EDGE_FIELDS
     }
     over = 0
-    e, m, o = _pack_edges(rows["e0"], rows["e0_mask"], L, L, budgets.e0, Nl, Nl)
-    out["e0"], out["e0_mask"], over = e, m, over + o
-    for name, off, sent in (("e1", (A, L), (Na, Nl)), ("e3", (A, A), (Na, Na))):
-        budget = getattr(budgets, name)
+    for name, (off, sent) in sides.items():
+        e, m = rows[name], rows[name + "_mask"]
+        if e.ndim == 3:  # static e0: (B, 2, E) -> one list
+            e, m = e[:, None], m[:, None]
         es, ms = [], []
-        for p in range(P):
-            e, m, o = _pack_edges(rows[name][:, p], rows[name + "_mask"][:, p], *off, budget, *sent)
-            es.append(e)
-            ms.append(m)
+        for j in range(e.shape[1]):  # snapshots (e1, e3) or map relations
+            ej, mj, o = _pack_edges(e[:, j], m[:, j], *off, getattr(budgets, name), *sent)
+            es.append(ej)
+            ms.append(mj)
             over += o
-        out[name], out[name + "_mask"] = np.stack(es), np.stack(ms)
-    es, ms = [], []
-    for r in range(rows["map_edges"].shape[1]):
-        e, m, o = _pack_edges(
-            rows["map_edges"][:, r], rows["map_edges_mask"][:, r], L, L, budgets.map_edges, Nl, Nl
-        )
-        es.append(e)
-        ms.append(m)
-        over += o
-    out["map_edges"], out["map_edges_mask"] = np.stack(es), np.stack(ms)
+        squeeze = rows[name].ndim == 3
+        out[name] = es[0] if squeeze else np.stack(es)
+        out[name + "_mask"] = ms[0] if squeeze else np.stack(ms)
     out["overflow"] = np.int32(over)
     return out
 
@@ -156,12 +154,11 @@ def train_batches(
 
 def eval_batches(
     data: dict[str, np.ndarray], budgets: EdgeBudgets
-) -> Iterator[tuple[np.ndarray, dict[str, np.ndarray], dict[str, np.ndarray]]]:
-    """(scenario indices, host rows, packed batch) over the split in order; the last batch
-    is padded with empty scenarios."""
+) -> Iterator[tuple[np.ndarray, dict[str, np.ndarray]]]:
+    """(scenario indices, packed batch) over the split in order; the last batch is padded
+    with empty scenarios."""
     B = budgets.batch_size
     n = len(data["agent_mask"])
     for s in range(0, n, B):
         idx = np.arange(s, min(n, s + B))
-        rows = take(data, idx)
-        yield idx, rows, pack(pad_rows(rows, B), budgets)
+        yield idx, pack(pad_rows(take(data, idx), B), budgets)

@@ -225,7 +225,9 @@ def train(
             disable=None,
         )
         losses = []
+        dropped = 0
         for i, batch in train_batches(tr, budgets, t.seed, epoch, start):
+            dropped += int(batch["overflow"])
             state, parts = trainer.train_step(state, batch)
             step += 1
             loss = float(parts["loss"])
@@ -258,6 +260,7 @@ def train(
             "step": step,
             "epoch": meta["epoch"],
             "train_loss": float(np.mean(losses)) if losses else None,
+            "train_edges_dropped": dropped,
             "seconds": round(time.time() - t0, 1),
             **_flat(res),
         }

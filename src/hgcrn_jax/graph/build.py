@@ -9,9 +9,9 @@ import numpy as np
 from hgcrn_jax import schema
 from hgcrn_jax.config import GraphConfig
 from hgcrn_jax.errors import InvalidValuesError
-from hgcrn_jax.graph.edges import agent_agent_edges, agent_lane_edges, mean_gap
+from hgcrn_jax.graph.edges import agent_agent_edges, agent_lane_edges, mean_gap, snapshot_speed
 from hgcrn_jax.graph.frame import Frame, focal_frame
-from hgcrn_jax.graph.lanes import LaneNodes, lane_nodes
+from hgcrn_jax.graph.lanes import lane_nodes
 from hgcrn_jax.scenario import OBJECT_TYPES, SCORED_TRACK, LaneMap, Scenario
 
 
@@ -53,28 +53,6 @@ def _place(dst: np.ndarray, mask: np.ndarray, edges: np.ndarray) -> None:
     mask[: edges.shape[1]] = True
 
 
-def _subset_lanes(lanes: LaneNodes, keep: np.ndarray) -> tuple[LaneNodes, int]:
-    """Restrict to ``keep`` (sorted node ids); edges touching dropped nodes go too."""
-    remap = -np.ones(lanes.num, np.int64)
-    remap[keep] = np.arange(len(keep))
-
-    def sub(e: np.ndarray) -> np.ndarray:
-        m = (remap[e[0]] >= 0) & (remap[e[1]] >= 0)
-        return remap[e[:, m]]
-
-    out = LaneNodes(
-        lanes.mid[keep],
-        lanes.vec[keep],
-        lanes.is_intersection[keep],
-        lanes.lane_type[keep],
-        lanes.segment[keep],
-        sub(lanes.suc),
-        sub(lanes.left),
-        sub(lanes.right),
-    )
-    return out, lanes.num - len(keep)
-
-
 def build_graph(
     scen: Scenario, lmap: LaneMap, cfg: GraphConfig, source: str = "<scenario>"
 ) -> tuple[dict[str, np.ndarray], GraphStats]:
@@ -103,7 +81,6 @@ def build_graph(
     head = frame.angle_to_local(scen.headings[idx][:, hist])
     val = scen.valid[idx][:, hist]  # (n, H)
     pos[~val] = 0.0
-    vel[~val] = 0.0
     last = np.arange(P) * tau + tau - 1  # the group's last step, (P,)
     state = np.concatenate([pos, vel, np.cos(head)[..., None], np.sin(head)[..., None]], -1)
     state[~val] = 0.0
@@ -133,12 +110,10 @@ def build_graph(
 
     # ---- lanes
     lanes = lane_nodes(lmap, frame, cfg.lane_radius, cfg.lane_spacing)
-    inside = np.linalg.norm(lanes.mid, axis=1) <= cfg.lane_radius
-    if not inside.all():  # pieces of long lanes beyond the radius
-        lanes, _ = _subset_lanes(lanes, np.nonzero(inside)[0])
     if lanes.num > L:
         order = np.argsort(np.linalg.norm(lanes.mid, axis=1), kind="stable")
-        lanes, trunc["lanes"] = _subset_lanes(lanes, np.sort(order[:L]))
+        trunc["lanes"] = lanes.num - L
+        lanes = lanes.subset(np.sort(order[:L]))
     out["lane_mask"][: lanes.num] = True
     out["lane_feat"][: lanes.num] = lanes.features()
     out["lane_coord"][: lanes.num] = lanes.mid
@@ -162,10 +137,7 @@ def build_graph(
     # ---- per-snapshot edges
     coord = out["agent_state"][:, :n, :2].astype(np.float64)  # (P, n, 2)
     heading = np.arctan2(out["agent_state"][:, :n, 5], out["agent_state"][:, :n, 4])
-    dv = out["agent_disp_valid"][:, :n]
-    speed = (
-        np.linalg.norm(out["agent_disp"][:, :n], axis=-1).sum(-1) / np.maximum(dv.sum(-1), 1) / 0.1
-    )
+    speed = snapshot_speed(out["agent_disp"][:, :n], out["agent_disp_valid"][:, :n])
     valid_p = out["agent_valid"][:, :n]
     gap = mean_gap(lanes, cfg.lane_spacing)
     e1 = agent_lane_edges(

@@ -8,6 +8,14 @@ from scipy.spatial import cKDTree
 
 from hgcrn_jax.graph.lanes import LaneNodes
 
+STEP_S = 0.1  # seconds between observed steps (10 Hz)
+
+
+def snapshot_speed(disp: np.ndarray, disp_valid: np.ndarray) -> np.ndarray:
+    """Average speed over each snapshot's observed displacements: (..., TAU, 2) -> (...)."""
+    dist = np.linalg.norm(disp, axis=-1).sum(-1)
+    return dist / np.maximum(disp_valid.sum(-1), 1) / STEP_S
+
 
 def dfs_depth(speed: np.ndarray, horizon_s: float, gap: float, lo: int, hi: int) -> np.ndarray:
     """Maximum search depth: the lane nodes an agent could pass within the horizon."""

@@ -8,6 +8,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from hgcrn_jax.graph.frame import Frame
+from hgcrn_jax.io.av2 import resample_polyline
 from hgcrn_jax.scenario import LANE_TYPES, LaneMap
 
 
@@ -28,6 +29,26 @@ class LaneNodes:
     def num(self) -> int:
         return len(self.mid)
 
+    def subset(self, keep: np.ndarray) -> LaneNodes:
+        """The nodes ``keep`` (sorted ids), renumbered; edges touching dropped nodes go."""
+        remap = -np.ones(self.num, np.int64)
+        remap[keep] = np.arange(len(keep))
+
+        def sub(e: np.ndarray) -> np.ndarray:
+            m = (remap[e[0]] >= 0) & (remap[e[1]] >= 0)
+            return remap[e[:, m]]
+
+        return LaneNodes(
+            self.mid[keep],
+            self.vec[keep],
+            self.is_intersection[keep],
+            self.lane_type[keep],
+            self.segment[keep],
+            sub(self.suc),
+            sub(self.left),
+            sub(self.right),
+        )
+
     def features(self) -> np.ndarray:
         """(N, 8): mid (2), vec (2), is_intersection, lane type one-hot (3)."""
         onehot = np.eye(len(LANE_TYPES), dtype=np.float32)[self.lane_type]
@@ -37,15 +58,14 @@ class LaneNodes:
 
 
 def _resample(line: np.ndarray, spacing: float) -> np.ndarray:
-    seg = np.linalg.norm(np.diff(line, axis=0), axis=1)
-    s = np.concatenate([[0.0], np.cumsum(seg)])
-    n = max(1, int(round(s[-1] / spacing)))
-    q = np.linspace(0.0, s[-1], n + 1)
-    return np.stack([np.interp(q, s, line[:, 0]), np.interp(q, s, line[:, 1])], -1)
+    """Points at about ``spacing`` metres along ``line`` (at least its two ends)."""
+    length = np.linalg.norm(np.diff(line, axis=0), axis=1).sum()
+    return resample_polyline(line, max(1, int(round(length / spacing))) + 1)
 
 
 def lane_nodes(lmap: LaneMap, frame: Frame, radius: float, spacing: float) -> LaneNodes:
-    """Nodes of the lane segments with a centerline point within ``radius`` of the origin."""
+    """Lane nodes (pieces of centerline) whose midpoint lies within ``radius`` of the
+    origin; the relations keep only edges between such nodes."""
     mids, vecs, inter, ltype, owner, first, last = [], [], [], [], [], {}, {}
     order = []
     count = 0
@@ -88,9 +108,11 @@ def lane_nodes(lmap: LaneMap, frame: Frame, radius: float, spacing: float) -> La
 
     left = _neighbour_edges(lmap, order, first, last, mid, "left_neighbor_id")
     right = _neighbour_edges(lmap, order, first, last, mid, "right_neighbor_id")
-    return LaneNodes(
+    nodes = LaneNodes(
         mid, vec, np.concatenate(inter), np.concatenate(ltype), owner_arr, suc, left, right
     )
+    inside = np.einsum("ij,ij->i", mid, mid) <= radius * radius
+    return nodes if inside.all() else nodes.subset(np.nonzero(inside)[0])
 
 
 def _neighbour_edges(lmap, order, first, last, mid, attr) -> np.ndarray:
