@@ -71,7 +71,7 @@ def scenes(name: str, n: int, data_root: Path) -> dict[str, np.ndarray]:
     for d in list_scenario_dirs(data_root)[:n]:
         scen, lmap = read_scenario_dir(d)
         rows.append(build_graph(scen, lmap, cfg)[0])
-    return {k: np.stack([r[k] for r in rows]) for k in schema.FIELDS}
+    return schema.stack(rows, cfg)
 
 
 def timed(f, *args, reps: int) -> float:

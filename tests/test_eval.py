@@ -7,7 +7,6 @@ import struct
 
 import numpy as np
 import pandas as pd
-import pytest
 
 from hgcrn_jax import eval as ev
 from hgcrn_jax.submission import to_city, to_local
@@ -125,9 +124,14 @@ def test_data_of_another_preset_is_refused(trained_run, av2_sample_dir, tmp_path
     assert "preset 'av2'" in err and "Traceback" not in err
 
 
-@pytest.mark.parametrize("missing", ["config.json"])
-def test_run_without_config_is_refused(trained_run, tmp_path, missing, capsys):
+def test_run_without_config_or_checkpoint_is_refused(trained_run, av2_sample_dir, tmp_path, capsys):
     run = tmp_path / "run"
     shutil.copytree(trained_run, run)
-    (run / missing).unlink()
-    assert ev.main(["--checkpoint", str(run), "--data", str(tmp_path)]) == 2
+    (run / "config.json").unlink()
+    assert ev.main(["--checkpoint", str(run), "--data", str(av2_sample_dir)]) == 2
+    assert "config.json: not a training run directory" in capsys.readouterr().err
+    shutil.copy(trained_run / "config.json", run)
+    shutil.rmtree(run / "checkpoints")
+    shutil.rmtree(run / "best")
+    assert ev.main(["--checkpoint", str(run), "--data", str(av2_sample_dir)]) == 2
+    assert "the run has no checkpoint yet" in capsys.readouterr().err

@@ -90,7 +90,7 @@ def load_data(
             "no readable scenario: neither a preprocessed split (with "
             "manifest.json) nor a folder of AV2 scenario folders",
         )
-    return {k: np.stack([r[k] for r in rows]) for k in schema.FIELDS}, skipped, raw
+    return schema.stack(rows, cfg.graph), skipped, raw
 
 
 def evaluate(

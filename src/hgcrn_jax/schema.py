@@ -114,6 +114,14 @@ def empty(cfg: GraphConfig) -> dict[str, np.ndarray]:
     return out
 
 
+def stack(rows: list[dict[str, np.ndarray]], cfg: GraphConfig) -> dict[str, np.ndarray]:
+    """Scenarios (one dict each) -> arrays with a leading scenario axis, schema dtypes."""
+    want = shapes(cfg)
+    if not rows:
+        return {k: np.zeros((0, *shape), dt) for k, (shape, dt) in want.items()}
+    return {k: np.stack([r[k] for r in rows]).astype(want[k][1]) for k in FIELDS}
+
+
 def check(arrays: dict[str, np.ndarray], cfg: GraphConfig, source: str, batched: int = 0) -> None:
     """Raise SchemaMismatchError unless ``arrays`` match the schema (with ``batched``
     leading axes)."""

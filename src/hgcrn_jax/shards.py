@@ -23,11 +23,7 @@ def shard_name(i: int) -> str:
 
 def write_shard(path: Path, rows: list[dict[str, np.ndarray]], cfg: GraphConfig) -> None:
     """Stack ``rows`` (each one scenario) and write them atomically."""
-    if rows:
-        want = schema.shapes(cfg)
-        arrays = {k: np.stack([r[k] for r in rows]).astype(want[k][1]) for k in schema.FIELDS}
-    else:
-        arrays = {k: np.zeros((0, *shape), dt) for k, (shape, dt) in schema.shapes(cfg).items()}
+    arrays = schema.stack(rows, cfg)
     with atomic_path(path) as tmp, open(tmp, "wb") as fh:
         np.savez_compressed(fh, **arrays)
 
@@ -73,5 +69,5 @@ def load_split(split_dir: Path, cfg: GraphConfig, graph_hash: str) -> dict[str, 
     parts = [read_shard(split_dir / s, cfg) for s in manifest["shards"]]
     parts = [p for p in parts if len(p["scenario_id"])]
     if not parts:
-        return {k: np.zeros((0, *shape), dt) for k, (shape, dt) in schema.shapes(cfg).items()}
+        return schema.stack([], cfg)
     return {k: np.concatenate([p[k] for p in parts]) for k in schema.FIELDS}
