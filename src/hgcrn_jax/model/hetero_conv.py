@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 
 from hgcrn_jax.model.graph_batch import Edges
-from hgcrn_jax.model.layers import MLP, Norm
+from hgcrn_jax.model.layers import MLP, Norm, PartsDense
 from hgcrn_jax.model.ops import gather, segment_max
 
 AGENT, LANE = 0, 1
@@ -61,25 +61,29 @@ class HeteroConv(nn.Module):
                 made[name] = make(name)
             return made[name]
 
+        # Q_z h_i is computed once per target node and gathered per edge: the same values
+        # as gathering h_i first, with a matmul over N_z rows instead of every edge's
+        qh: dict[int, jax.Array] = {}
+        for zt in sorted({t for _, t in (RELATIONS[r] for r in edges)}):
+            qh[zt] = part("q", zt, lambda n: nn.Dense(d, name=n))(h[zt])
         msg = [jnp.zeros_like(h[AGENT]), jnp.zeros_like(h[LANE])]
         for r, e in edges.items():
             zs, zt = RELATIONS[r]
-            q = part("q", zt, lambda n: nn.Dense(d, name=n))
-            psi = part("psi", r, lambda n: nn.Dense(d, name=n))
+            psi = part("psi", r, lambda n: PartsDense(d, name=n))
             psi_norm = part("psi_norm", r, lambda n: Norm(self.norm, name=n))
             f = part("f", r, lambda n: MLP((d, d), norm=self.norm, name=n))
-            hi, hj = gather(h[zt], e.tgt), gather(h[zs], e.src)
-            dc = gather(c[zt], e.tgt) - gather(c[zs], e.src)
-            rel = nn.relu(psi_norm(psi(jnp.concatenate([q(hi) * hj, dc], -1))))
-            m = f(jnp.concatenate([hj, rel], -1))
+            qi, hj = gather(qh[zt], e.tgt), gather(h[zs], e.src)  # (E, d)
+            dc = gather(c[zt], e.tgt) - gather(c[zs], e.src)  # (E, 2)
+            rel = nn.relu(psi_norm(psi(qi * hj, dc)))  # psi((Q h_i) * h_j, c_i - c_j)
+            m = f(hj, rel)  # f(h_j || rel)
             msg[zt] = msg[zt] + segment_max(m, e.tgt, e.mask, h[zt].shape[0])
         out = []
         for z in (AGENT, LANE):
             nu = part("nu", z, lambda n: nn.Dense(d, name=n))
             nu_norm = part("nu_norm", z, lambda n: Norm(self.norm, name=n))
-            w = part("w", z, lambda n: nn.Dense(d, name=n))
+            w = part("w", z, lambda n: PartsDense(d, name=n))
             w_norm = part("w_norm", z, lambda n: Norm(self.norm, name=n))
-            upd = w_norm(w(jnp.concatenate([nn.relu(nu_norm(nu(h[z]))), nn.relu(msg[z])], -1)))
+            upd = w_norm(w(nn.relu(nu_norm(nu(h[z]))), nn.relu(msg[z])))  # W_z [nu || msg]
             out.append(nn.relu(upd + h[z]))
         return out[AGENT], out[LANE]
 
