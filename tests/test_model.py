@@ -122,7 +122,7 @@ def test_parts_dense_is_dense_on_the_concatenation():
 def test_operator_matches_the_paper_equations_in_numpy():
     h, c, e0, e1, e3 = _graph(np.random.default_rng(0))
     rels = _rels(e0, e1, e3)
-    conv = HeteroConv(D, heterogeneous=True, norm=False)
+    conv = HeteroConv(D, heterogeneous=True, norm="none")
     params = conv.init(jax.random.key(0), h, c, rels)
     got = conv.apply(params, h, c, rels)
     want = _numpy_operator(params, h, c, rels)
@@ -130,7 +130,7 @@ def test_operator_matches_the_paper_equations_in_numpy():
         np.testing.assert_allclose(np.asarray(g), w, rtol=1e-5, atol=1e-5)
 
 
-@pytest.mark.parametrize("norm", [False, True])
+@pytest.mark.parametrize("norm", ["none", "nodes", "all"])
 def test_padding_and_edge_order_change_nothing(norm):
     h, c, e0, e1, e3 = _graph(np.random.default_rng(1))
     conv = HeteroConv(D, norm=norm)
@@ -158,6 +158,27 @@ def test_isolated_nodes_get_zero_messages_and_finite_gradients():
         params, h
     )
     assert all(bool(jnp.all(jnp.isfinite(g))) for g in jax.tree.leaves(grads))
+
+
+def test_segment_max_gradient_is_jaxs_own_with_ties_and_padding():
+    """Our hand-written gradient against autodiff of jax.ops.segment_max: ties split
+    evenly, padded edges and empty segments get nothing."""
+    data = jnp.asarray(np.random.default_rng(6).normal(size=(7, 3)), jnp.float32)
+    data = data.at[1].set(data[0])  # edges 0 and 1 into segment 0 tie on every feature
+    seg = jnp.array([0, 0, 1, 1, 1, 3, 2])
+    mask = jnp.array([True, True, True, True, True, True, False])  # edge 6 is padding
+    w = jnp.asarray(np.random.default_rng(7).normal(size=(5, 3)), jnp.float32)
+
+    def reference(x):
+        out = jax.ops.segment_max(x, jnp.where(mask, seg, 5), num_segments=5)
+        return jnp.where(jnp.isneginf(out), 0.0, out)
+
+    np.testing.assert_allclose(segment_max(data, seg, mask, 5), reference(data))
+    ours = jax.grad(lambda x: (segment_max(x, seg, mask, 5) * w).sum())(data)
+    ref = jax.grad(lambda x: (reference(x) * w).sum())(data)
+    np.testing.assert_allclose(ours, ref, rtol=1e-6)
+    assert float(ours[0, 0]) == pytest.approx(float(w[0, 0]) / 2)  # a tie: half each
+    assert not bool(jnp.any(ours[6]))
 
 
 def test_homogeneous_variant_shares_parameters():

@@ -125,3 +125,34 @@ def test_packing_keeps_every_edge_within_budget_and_counts_the_rest(split, tmp_p
     total = sum(int(data[f + "_mask"].sum()) for f in ("e0", "e1", "e3", "map_edges"))
     assert kept + int(packed["overflow"]) == total and int(packed["overflow"]) > 0
     assert packed["e1"].shape == (CFG.graph.num_snapshots, 2, 30)
+
+
+def test_lane_nodes_pack_scenario_after_scenario_and_a_lane_budget_drops_their_edges(
+    split, tmp_path
+):
+    from hgcrn_jax.pipeline import full_budgets, pack
+
+    prep.preprocess_split(split, tmp_path / "p", CFG, shard_size=8, workers=1)
+    data = load_split(tmp_path / "p", CFG.graph, CFG.graph_hash())
+    B = len(data["agent_mask"])
+    n = data["lane_mask"].sum(1)
+    full = pack(data, full_budgets(data, B))
+    rows = full["lane_feat"][full["lane_mask"]]
+    np.testing.assert_array_equal(rows, data["lane_feat"][data["lane_mask"]])
+    # scenario b's lanes start at the sum of the earlier scenarios' lane counts
+    b = 1
+    start = int(n[:b].sum())
+    np.testing.assert_array_equal(
+        full["lane_coord"][start : start + n[b]], data["lane_coord"][b, : n[b]]
+    )
+    assert full["e0"][1][full["e0_mask"]].max() < int(n.sum())
+    # a lane budget of the first scenario's lanes only: every kept edge stays inside them
+    tight = replace(full_budgets(data, B), lanes=int(n[0]))
+    packed = pack(data, tight)
+    assert packed["lane_mask"].shape == (n[0],) and packed["lane_mask"].all()
+    for f in ("e0", "map_edges"):
+        e, m = packed[f], packed[f + "_mask"]
+        assert np.all(e[..., 0, :][m] < n[0]) and np.all(e[..., 1, :][m] < n[0])
+    kept = sum(int(packed[f + "_mask"].sum()) for f in ("e0", "e1", "e3", "map_edges"))
+    total = sum(int(data[f + "_mask"].sum()) for f in ("e0", "e1", "e3", "map_edges"))
+    assert kept + int(packed["overflow"]) == total and int(packed["overflow"]) > 0

@@ -68,7 +68,7 @@ class ModelConfig:
     recurrent: bool = True  # False: no recurrence (GCM applied once on the last snapshot)
     motion_encoder: bool = True
     gate: str = "sum"  # spatio-temporal gate g(H, M)
-    norm: bool = True  # LayerNorm inside the operator (see model.hetero_conv)
+    norm: str = "nodes"  # LayerNorm placement: nodes | all | none (see model.hetero_conv)
     remat: bool = False  # recompute snapshot activations in the backward pass (memory)
 
 

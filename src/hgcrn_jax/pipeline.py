@@ -1,13 +1,15 @@
 """Shards -> batches (numpy, on the host).
 
-A batch is a jraph-style disjoint union: node arrays keep a batch axis (B, A, ...) and
-(B, L, ...), which the model flattens to B*A agent and B*L lane rows; edge lists of the B
-scenarios are packed into one list per relation with global node indices, padded to a
-per-batch budget with the global sentinel (B*A or B*L). Per-scenario budgets are sized
-for the largest scenes, so a batch of B scenes rarely needs B times that: packing to a
-budget fitted on the training split (mean + 4 standard deviations of a batch's total)
-cuts the padded edges the model computes on. A batch over budget drops its last edges
-and counts them (``overflow``).
+A batch is a jraph-style disjoint union. Agent arrays keep a batch axis (B, A, ...), which
+the model flattens to B*A rows (losses and metrics read them per scenario). Lane nodes of
+the B scenarios are packed into one array of ``lanes`` rows (scenario after scenario),
+and the edge lists into one list per relation with global node indices, each padded with
+its global sentinel (B*A for agents, ``lanes`` for lane nodes). Per-scenario budgets are
+sized for the largest scenes, so a batch of B scenes rarely needs B times that: packing
+to budgets fitted on the training split (mean + 4 standard deviations of a batch's total)
+cuts the padded rows the model computes on (at the av2 preset it halves the lane rows).
+A batch over a budget drops its last lanes or edges; ``overflow`` counts the edges
+dropped, those of dropped lanes included.
 """
 
 from __future__ import annotations
@@ -25,13 +27,16 @@ ROUND = 128
 
 @dataclass(frozen=True)
 class EdgeBudgets:
-    """Edges per batch for each relation (per snapshot for e1/e3, per relation for map)."""
+    """Rows per batch: edges for each relation (per snapshot for e1/e3, per relation for
+    map) and lane nodes (``lanes``; 0, as in runs made before lanes were packed, means
+    B x the per-scenario budget)."""
 
     batch_size: int
     e0: int
     e1: int
     e3: int
     map_edges: int
+    lanes: int = 0
 
 
 def _round(x: float) -> int:
@@ -39,10 +44,11 @@ def _round(x: float) -> int:
 
 
 def fit_edge_budgets(data: dict[str, np.ndarray], batch_size: int) -> EdgeBudgets:
-    """Budgets from the split's per-scenario edge counts (capped at B x the scene budget)."""
+    """Budgets from the split's per-scenario edge and lane counts (capped at B x the
+    per-scenario budget)."""
     out = {}
-    for f in EDGE_FIELDS:
-        m = data[f + "_mask"]  # (S, [P|R,] E)
+    for f in (*EDGE_FIELDS, "lane"):
+        m = data[f + "_mask"]  # (S, [P|R,] E) or (S, L)
         counts = (
             m.sum(-1).reshape(len(m), -1).max(1).astype(np.float64)
             if m.ndim > 2
@@ -51,29 +57,41 @@ def fit_edge_budgets(data: dict[str, np.ndarray], batch_size: int) -> EdgeBudget
         cap = batch_size * m.shape[-1]
         want = batch_size * counts.mean() + 4.0 * np.sqrt(batch_size) * counts.std()
         out[f] = min(cap, _round(want)) if len(counts) else cap
+    out["lanes"] = out.pop("lane")
     return EdgeBudgets(batch_size, **out)
 
 
 def full_budgets(data: dict[str, np.ndarray], batch_size: int) -> EdgeBudgets:
     """Budgets that never overflow (B x the per-scenario budget)."""
-    return EdgeBudgets(batch_size, *(batch_size * data[f + "_mask"].shape[-1] for f in EDGE_FIELDS))
+    sizes = (batch_size * data[f + "_mask"].shape[-1] for f in (*EDGE_FIELDS, "lane"))
+    return EdgeBudgets(batch_size, *sizes)
+
+
+def _lane_index(lane_mask: np.ndarray, budget: int) -> np.ndarray:
+    """lane_mask (B, L) -> (B, L) row of each lane node in the packed array, scenario
+    after scenario; ``budget`` (the sentinel) for empty slots and lanes over budget."""
+    idx = np.cumsum(lane_mask.reshape(-1)).reshape(lane_mask.shape) - 1
+    return np.where(lane_mask & (idx < budget), idx, budget)
 
 
 def _pack_edges(
     e: np.ndarray,
     m: np.ndarray,
-    off_src: int,
-    off_tgt: int,
+    to_src,
+    to_tgt,
     budget: int,
     sent_src: int,
     sent_tgt: int,
 ) -> tuple[np.ndarray, np.ndarray, int]:
-    """e (B, 2, E), m (B, E) -> (2, budget) global, mask (budget,), overflow count."""
+    """e (B, 2, E), m (B, E) -> (2, budget) global, mask (budget,), overflow count.
+    ``to_src``/``to_tgt`` map (scenario, local index) to the global index or sentinel."""
     b, k = np.nonzero(m)
-    src = e[b, 0, k] + b * off_src
-    tgt = e[b, 1, k] + b * off_tgt
-    n = len(b)
-    over = max(0, n - budget)
+    src = to_src(b, e[b, 0, k])
+    tgt = to_tgt(b, e[b, 1, k])
+    alive = (src != sent_src) & (tgt != sent_tgt)  # both ends kept by the node budgets
+    src, tgt = src[alive], tgt[alive]
+    n = len(src)
+    over = len(b) - min(n, budget)
     n = min(n, budget)
     out = np.empty((2, budget), np.int32)
     out[0].fill(sent_src)
@@ -90,19 +108,35 @@ def pack(rows: dict[str, np.ndarray], budgets: EdgeBudgets) -> dict[str, np.ndar
     the number of edges dropped because the batch exceeded its budgets."""
     B, P, A = rows["agent_valid"].shape
     L = rows["lane_mask"].shape[1]
-    Na, Nl = B * A, B * L
-    # relation -> (per-scenario offsets of source and target, global sentinels)
+    Na, Nl = B * A, budgets.lanes or B * L
+    lane_row = _lane_index(rows["lane_mask"], Nl)  # (B, L)
+
+    def agent(b, i):
+        return (b * A + i).astype(np.int32)
+
+    def lane(b, i):
+        return lane_row[b, i].astype(np.int32)
+
+    # relation -> (maps of source and target to global rows, global sentinels)
     sides = {
-        "e0": ((L, L), (Nl, Nl)),
-        "e1": ((A, L), (Na, Nl)),
-        "e3": ((A, A), (Na, Na)),
-        "map_edges": ((L, L), (Nl, Nl)),
+        "e0": ((lane, lane), (Nl, Nl)),
+        "e1": ((agent, lane), (Na, Nl)),
+        "e3": ((agent, agent), (Na, Na)),
+        "map_edges": ((lane, lane), (Nl, Nl)),
     }
     out = {
         k: v
         for k, v in rows.items()
-        if k not in schema.HOST_ONLY and k.split("_mask")[0] not in EDGE_FIELDS
+        if k not in schema.HOST_ONLY
+        and k.split("_mask")[0] not in EDGE_FIELDS
+        and not k.startswith("lane_")
     }
+    kept = lane_row < Nl
+    for k in ("lane_feat", "lane_coord", "lane_mask"):
+        v = rows[k]
+        packed = np.zeros((Nl, *v.shape[2:]), v.dtype)  # (N_l, ...)
+        packed[lane_row[kept]] = v[kept]
+        out[k] = packed
     over = 0
     for name, (off, sent) in sides.items():
         e, m = rows[name], rows[name + "_mask"]

@@ -1,8 +1,8 @@
 """A packed batch (see ``pipeline.pack``) as one disjoint-union graph, inside jit.
 
-Agent and lane nodes of all B scenarios are flattened to N_a = B*A and N_l = B*L rows;
-the packed edge lists already hold global indices, padding at the sentinel N_a (or N_l),
-which the segment ops drop.
+Agent nodes of all B scenarios are flattened to N_a = B*A rows; lane nodes come packed
+(N_l rows, the batch's lane budget); the packed edge lists already hold global indices,
+padding at the sentinel N_a (or N_l), which the segment ops drop.
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ class Edges(NamedTuple):
 
 class GraphBatch(NamedTuple):
     num_agents: int  # N_a = B * A
-    num_lanes: int  # N_l = B * L
+    num_lanes: int  # N_l: lane rows of the packed batch
     agent_state: jax.Array  # (P, N_a, 6)
     agent_type: jax.Array  # (N_a,) int
     agent_disp: jax.Array  # (P, N_a, TAU * 3): displacement and its validity
@@ -41,8 +41,7 @@ class GraphBatch(NamedTuple):
 def make_graph_batch(batch: dict[str, jax.Array]) -> GraphBatch:
     batch = {k: jnp.asarray(v) for k, v in batch.items()}
     B, P, A = batch["agent_valid"].shape
-    L = batch["lane_mask"].shape[1]
-    Na, Nl = B * A, B * L
+    Na, Nl = B * A, batch["lane_mask"].shape[0]
 
     def per_snap(x):  # (B, P, A, ...) -> (P, B*A, ...)
         x = jnp.swapaxes(x, 0, 1)
@@ -72,9 +71,9 @@ def make_graph_batch(batch: dict[str, jax.Array]) -> GraphBatch:
         agent_disp=per_snap(disp),
         agent_valid=per_snap(batch["agent_valid"]),
         agent_coord=per_snap(state[..., :2]),
-        lane_feat=lane_feat.reshape(Nl, -1),
-        lane_coord=batch["lane_coord"].astype(jnp.float32).reshape(Nl, 2) * COORD_SCALE,
-        lane_mask=batch["lane_mask"].reshape(-1),
+        lane_feat=lane_feat,
+        lane_coord=batch["lane_coord"].astype(jnp.float32) * COORD_SCALE,
+        lane_mask=batch["lane_mask"],
         e0=edges("e0"),
         e1=edges("e1"),
         e3=edges("e3"),

@@ -7,10 +7,15 @@ For each relation r and edge j -> i:
     h_i' = ReLU(W_z [nu_z(h_i) || msg_i] + h_i)        nu: linear + ReLU, W_z per node type
 ``heterogeneous=False`` gives HomoGCN: one psi/f/Q/W/nu for every relation and node type.
 
-``norm=True`` (the default) adds a LayerNorm inside psi, f, nu and before the residual,
-as LaneGCN does with GroupNorm. The paper's equations have none, but without it the
-Hadamard product makes the recurrent stack grow super-exponentially: with random weights
-the states overflow float32 by the 5th snapshot (measured on the embedded data).
+``norm`` places LayerNorms, which the paper's equations do not have: without any, the
+Hadamard product makes the recurrent stack grow super-exponentially (with random weights
+the states overflow float32 by the 5th snapshot, measured on the embedded data).
+- ``"nodes"`` (the default): pre-norm, as in pre-LN transformers: each node type's state
+  is normalised once per operator before it enters the messages and nu, and the update
+  is normalised before the residual. Messages see bounded inputs; edges carry no norm.
+- ``"all"``: LaneGCN's placement (its GroupNorm after nearly every linear layer): a
+  LayerNorm inside psi, f and nu and before the residual; on every edge, so slower.
+- ``"none"``: the paper's equations exactly (for tests and short recurrences).
 """
 
 from __future__ import annotations
@@ -40,10 +45,13 @@ def relation_edges(e0: Edges, e1: Edges, e3: Edges) -> dict[str, Edges]:
     return {"e0": e0, "e1": e1, "e2": Edges(e1.tgt, e1.src, e1.mask), "e3": e3}
 
 
+NORMS = ("nodes", "all", "none")
+
+
 class HeteroConv(nn.Module):
     hidden: int
     heterogeneous: bool = True
-    norm: bool = True
+    norm: str = "nodes"  # one of NORMS
 
     @nn.compact
     def __call__(
@@ -53,6 +61,9 @@ class HeteroConv(nn.Module):
         edges: dict[str, Edges],
     ) -> tuple[jax.Array, jax.Array]:
         d = self.hidden
+        if self.norm not in NORMS:
+            raise ValueError(f"norm must be one of {NORMS}, not {self.norm!r}")
+        on_edges, on_nodes = self.norm == "all", self.norm != "none"
         made: dict[str, nn.Module] = {}
 
         def part(kind: str, ident: object, make: Callable[[str], nn.Module]) -> nn.Module:
@@ -63,6 +74,9 @@ class HeteroConv(nn.Module):
 
         # Q_z h_i is computed once per target node and gathered per edge: the same values
         # as gathering h_i first, with a matmul over N_z rows instead of every edge's
+        res = h  # the residual always adds the incoming state
+        if self.norm == "nodes":
+            h = tuple(part("in_norm", z, lambda n: Norm(True, name=n))(h[z]) for z in (AGENT, LANE))
         qh: dict[int, jax.Array] = {}
         for zt in sorted({t for _, t in (RELATIONS[r] for r in edges)}):
             qh[zt] = part("q", zt, lambda n: nn.Dense(d, name=n))(h[zt])
@@ -70,8 +84,8 @@ class HeteroConv(nn.Module):
         for r, e in edges.items():
             zs, zt = RELATIONS[r]
             psi = part("psi", r, lambda n: PartsDense(d, name=n))
-            psi_norm = part("psi_norm", r, lambda n: Norm(self.norm, name=n))
-            f = part("f", r, lambda n: MLP((d, d), norm=self.norm, name=n))
+            psi_norm = part("psi_norm", r, lambda n: Norm(on_edges, name=n))
+            f = part("f", r, lambda n: MLP((d, d), norm=on_edges, name=n))
             qi, hj = gather(qh[zt], e.tgt), gather(h[zs], e.src)  # (E, d)
             dc = gather(c[zt], e.tgt) - gather(c[zs], e.src)  # (E, 2)
             rel = nn.relu(psi_norm(psi(qi * hj, dc)))  # psi((Q h_i) * h_j, c_i - c_j)
@@ -80,11 +94,11 @@ class HeteroConv(nn.Module):
         out = []
         for z in (AGENT, LANE):
             nu = part("nu", z, lambda n: nn.Dense(d, name=n))
-            nu_norm = part("nu_norm", z, lambda n: Norm(self.norm, name=n))
+            nu_norm = part("nu_norm", z, lambda n: Norm(on_edges, name=n))
             w = part("w", z, lambda n: PartsDense(d, name=n))
-            w_norm = part("w_norm", z, lambda n: Norm(self.norm, name=n))
+            w_norm = part("w_norm", z, lambda n: Norm(on_nodes, name=n))
             upd = w_norm(w(nn.relu(nu_norm(nu(h[z]))), nn.relu(msg[z])))  # W_z [nu || msg]
-            out.append(nn.relu(upd + h[z]))
+            out.append(nn.relu(upd + res[z]))
         return out[AGENT], out[LANE]
 
 
@@ -94,7 +108,7 @@ class GCM(nn.Module):
     hidden: int
     num_layers: int
     heterogeneous: bool = True
-    norm: bool = True
+    norm: str = "nodes"
     conv: type[nn.Module] = HeteroConv
 
     @nn.compact
