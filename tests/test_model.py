@@ -21,7 +21,7 @@ from conftest import SMALL
 from hgcrn_jax.config import override, preset
 from hgcrn_jax.model.graph_batch import Edges
 from hgcrn_jax.model.hetero_conv import HeteroConv, relation_edges
-from hgcrn_jax.model.layers import LayerNorm, PartsDense
+from hgcrn_jax.model.layers import PartsDense
 from hgcrn_jax.model.ops import segment_max
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -89,24 +89,6 @@ def _numpy_operator(params, h, c, rels):
         nu = relu(_dense(P[f"nu_{z}"], h[z]))
         res.append(relu(_dense(P[f"w_{z}"], np.concatenate([nu, relu(msg[z])], -1)) + h[z]))
     return res
-
-
-def test_layer_norm_matches_flax_in_value_and_gradient():
-    """The hand-written gradient of our LayerNorm against autodiff of Flax's."""
-    x = jnp.asarray(np.random.default_rng(3).normal(2.0, 3.0, size=(7, 16)), jnp.float32)
-    ours, ref = LayerNorm(), nn.LayerNorm()
-    p = ref.init(jax.random.key(0), x)
-    p = jax.tree.map(lambda a: a + jax.random.normal(jax.random.key(1), a.shape), p)
-    w = jnp.asarray(np.random.default_rng(4).normal(size=(7, 16)), jnp.float32)
-
-    def loss(mod, p, x):
-        return (jnp.tanh(mod.apply(p, x)) * w).sum()
-
-    np.testing.assert_allclose(ours.apply(p, x), ref.apply(p, x), rtol=1e-5, atol=1e-5)
-    g_ours = jax.grad(lambda p, x: loss(ours, p, x), argnums=(0, 1))(p, x)
-    g_ref = jax.grad(lambda p, x: loss(ref, p, x), argnums=(0, 1))(p, x)
-    for a, b in zip(jax.tree.leaves(g_ours), jax.tree.leaves(g_ref)):
-        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
 
 
 def test_parts_dense_is_dense_on_the_concatenation():

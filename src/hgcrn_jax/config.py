@@ -69,7 +69,9 @@ class ModelConfig:
     motion_encoder: bool = True
     gate: str = "sum"  # spatio-temporal gate g(H, M)
     norm: str = "nodes"  # LayerNorm placement: nodes | all | none (see model.hetero_conv)
-    remat: bool = False  # recompute snapshot activations in the backward pass (memory)
+    # recompute each snapshot's activations in the backward pass: at av2, batch 32, XLA
+    # plans 2.0 GiB of temporaries instead of 8.6, and on CPU the step is faster too
+    remat: bool = False
 
 
 @dataclass(frozen=True)

@@ -7,7 +7,8 @@ and the edge lists into one list per relation with global node indices, each pad
 its global sentinel (B*A for agents, ``lanes`` for lane nodes). Per-scenario budgets are
 sized for the largest scenes, so a batch of B scenes rarely needs B times that: packing
 to budgets fitted on the training split (mean + 4 standard deviations of a batch's total)
-cuts the padded rows the model computes on (at the av2 preset it halves the lane rows).
+cuts the padded rows the model computes on (at the av2 preset, 32 scenes: 20k lane rows
+instead of 32k).
 A batch over a budget drops its last lanes or edges; ``overflow`` counts the edges
 dropped, those of dropped lanes included.
 """

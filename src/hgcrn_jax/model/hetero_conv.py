@@ -72,11 +72,11 @@ class HeteroConv(nn.Module):
                 made[name] = make(name)
             return made[name]
 
-        # Q_z h_i is computed once per target node and gathered per edge: the same values
-        # as gathering h_i first, with a matmul over N_z rows instead of every edge's
         res = h  # the residual always adds the incoming state
         if self.norm == "nodes":
             h = tuple(part("in_norm", z, lambda n: Norm(True, name=n))(h[z]) for z in (AGENT, LANE))
+        # Q_z h_i is computed once per target node and gathered per edge: the same values
+        # as gathering h_i first, with a matmul over N_z rows instead of every edge's
         qh: dict[int, jax.Array] = {}
         for zt in sorted({t for _, t in (RELATIONS[r] for r in edges)}):
             qh[zt] = part("q", zt, lambda n: nn.Dense(d, name=n))(h[zt])
