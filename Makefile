@@ -51,6 +51,7 @@ bench-preprocess: $(DATA)/test/manifest.json | $(STAMP)
 
 bench: bench-preprocess
 	$(BIN)/python -m experiments.bench_model
+	$(BIN)/python -m experiments.profile_step
 
 clean:
 	rm -rf $(PROC) runs bench_results

@@ -1,6 +1,7 @@
 """Model speed per preset on scenes of realistic size (the embedded data):
 train-step time and scenarios/s, inference latency at batch 1 and 32, compile time, peak
-memory, and model FLOPs per scenario as a share of this machine's measured matmul rate.
+memory, and model FLOPs per scenario as a share of this machine's matmul rate, measured
+between the timed steps (the machine's speed drifts; the highest rate is used).
 
 FLOPs are counted two ways and both are reported: (a) analytically from the jaxpr, every
 dot_general's 2*M*N*K with a scan's body multiplied by its trip count; (b) XLA's
@@ -83,7 +84,7 @@ def timed(f, *args, reps: int) -> float:
     return float(np.median(times))
 
 
-def bench(name: str, data: dict[str, np.ndarray], batch: int, steps: int, rate: float) -> dict:
+def bench(name: str, data: dict[str, np.ndarray], batch: int, steps: int) -> dict:
     cfg = preset(name)
     budgets = fit_edge_budgets(data, batch)
     b = pack(take(data, np.arange(batch)), budgets)
@@ -93,13 +94,17 @@ def bench(name: str, data: dict[str, np.ndarray], batch: int, steps: int, rate: 
     state, parts = trainer.train_step(state, b)
     jax.block_until_ready(parts)
     compile_s = time.perf_counter() - t
-    times = []
+    # this shared machine's speed drifts by tens of percent within minutes: the matmul
+    # rate is measured between the timed steps, and the highest is used (conservative)
+    times, rates = [], [matmul_rate()]
     for _ in range(steps):
         t = time.perf_counter()
         state, parts = trainer.train_step(state, b)
         jax.block_until_ready(parts)
         times.append(time.perf_counter() - t)
+        rates.append(matmul_rate())
     step_s = float(np.median(times))
+    rate = max(rates)
 
     def loss(p, batch_):
         from hgcrn_jax.losses import loss_fn
@@ -147,6 +152,7 @@ def bench(name: str, data: dict[str, np.ndarray], batch: int, steps: int, rate: 
         "GFLOP/scen (train)": flops_step / batch / 1e9,
         "executed GFLOP/scen": executed / batch / 1e9,
         "XLA GFLOP/step (scan once)": xla_flops / 1e9,
+        "matmul GFLOP/s": rate / 1e9,
         "% of matmul rate": 100 * flops_step / step_s / rate,
         "% executed": 100 * executed / step_s / rate,
         "peak RSS MB": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
@@ -160,12 +166,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--batch", type=int, default=32)
     ap.add_argument("--steps", type=int, default=3)
     args = ap.parse_args(argv)
-    rate = matmul_rate()
-    print(f"measured matmul rate: {rate / 1e9:.1f} GFLOP/s (float32, 2048^2)")
     rows = []
     for name in args.presets.split(","):
         data = scenes(name, max(args.batch, 32), args.data)
-        rows.append(bench(name, data, args.batch, args.steps, rate))
+        rows.append(bench(name, data, args.batch, args.steps))
         print(rows[-1])
     cols = list(rows[0])
     write(
@@ -173,7 +177,8 @@ def main(argv: list[str] | None = None) -> int:
         rows,
         cols,
         {
-            "matmul_gflops": rate / 1e9,
+            "matmul": "float32 2048^2 x 2048^2 under jit, best of 3 x 10, measured between "
+            "each preset's timed steps; the highest is the row's rate",
             "reference": "LaneGCN official code on a 2-core CPU: 67 ms "
             "batch-1 inference, 8.2-8.9 s batch-32 step",
         },

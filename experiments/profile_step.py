@@ -1,0 +1,123 @@
+"""Where the time of one compiled train step goes: a profiler trace of the step, each
+executed XLA op mapped to its HLO instruction, summed by kind (fusions holding a matmul
+vs. the rest) and by model part (encoder scan, map encoder, motion encoder, decoder...).
+
+It explains the utilisation column of ``bench_model``: the share of the step spent in
+matmul fusions, and the FLOP rate inside them, bound what a step can reach.
+
+    python -m experiments.profile_step [--preset av2] [--batch 32]
+"""
+
+from __future__ import annotations
+
+import argparse
+import gzip
+import json
+import re
+import tempfile
+from collections import defaultdict
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from experiments.bench_model import jaxpr_flops, matmul_rate, scenes
+from experiments.report import write
+from hgcrn_jax.losses import loss_fn
+from hgcrn_jax.pipeline import fit_edge_budgets, pack, take
+from hgcrn_jax.train import Trainer
+
+PARTS = ("map_encoder", "motion_encoder", "decoder", "encoder", "loss_fn")
+CONTROL = ("while", "call", "conditional")  # time of their bodies is counted inside
+
+
+def hlo_ops(hlo: str) -> dict[str, tuple[str, str, int]]:
+    """instruction name -> (opcode, op_name metadata, matmuls inside it)."""
+    bodies = {m.group(1): m.group(0) for m in re.finditer(r"^%(\S+) \(.*?^}", hlo, re.S | re.M)}
+    ops = {}
+    for line in hlo.splitlines():
+        m = re.match(r"\s*(?:ROOT )?%(\S+) = \S+ (\w+)\(", line)
+        if not m:
+            continue
+        name = re.search(r'op_name="([^"]+)"', line)
+        called = re.search(r"calls=%([\w.\-]+)", line)
+        body = bodies.get(called.group(1), "") if called else ""
+        dots = body.count(" dot(") + (m.group(2) == "dot")
+        ops[m.group(1)] = (m.group(2), name.group(1) if name else "", dots)
+    return ops
+
+
+def trace_events(folder: Path) -> list[dict]:
+    files = sorted(folder.glob("plugins/profile/*/*.trace.json.gz"))
+    if not files:
+        raise SystemExit(f"error: {folder}: the profiler wrote no trace")
+    return [e for e in json.load(gzip.open(files[-1]))["traceEvents"] if e.get("ph") == "X"]
+
+
+def profile(preset_name: str, batch: int, data_root: Path) -> tuple[list[dict], dict]:
+    from hgcrn_jax.config import preset
+
+    cfg = preset(preset_name)
+    data = scenes(preset_name, batch, data_root)
+    b = pack(take(data, np.arange(batch)), fit_edge_budgets(data, batch))
+    trainer = Trainer(cfg, 1000)
+    state = trainer.init(b)
+    state, parts = trainer.train_step(state, b)  # compile
+    jax.block_until_ready(parts)
+    ops = hlo_ops(trainer.train_step.lower(state, b).compile().as_text())
+    with tempfile.TemporaryDirectory() as tmp:
+        jax.profiler.start_trace(tmp)
+        state, parts = trainer.train_step(state, b)
+        jax.block_until_ready(parts)
+        jax.profiler.stop_trace()
+        events = trace_events(Path(tmp))
+    by_kind: dict[str, float] = defaultdict(float)
+    by_part: dict[str, float] = defaultdict(float)
+    for e in events:
+        if e["name"] not in ops:
+            continue
+        opcode, name, dots = ops[e["name"]]
+        if opcode in CONTROL:
+            continue
+        kind = "matmul fusions" if dots else "other ops"
+        by_kind[kind] += e["dur"] / 1e6
+        by_part[next((p for p in PARTS if p in name), "other")] += e["dur"] / 1e6
+
+    def loss(p):
+        return loss_fn(*trainer.model.apply(p, b), b, cfg.train)[0]
+
+    # executed FLOPs: with remat they include the recomputed forward pass
+    loss_flops = jaxpr_flops(jax.make_jaxpr(jax.grad(loss))(state["params"]).jaxpr)
+    rate = matmul_rate()
+    total = sum(by_kind.values())
+    rows = [
+        {"what": k, "seconds": v, "share %": 100 * v / total}
+        for k, v in sorted({**by_kind, **{f"part: {p}": v for p, v in by_part.items()}}.items())
+    ]
+    mm = by_kind.get("matmul fusions", float("nan"))
+    extra = {
+        "preset": preset_name,
+        "batch": batch,
+        "traced step s": total,
+        "executed matmul GFLOP": loss_flops / 1e9,
+        "GFLOP/s inside matmul fusions": loss_flops / mm / 1e9,
+        "measured matmul GFLOP/s": rate / 1e9,
+    }
+    return rows, extra
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--data", type=Path, default=Path("data/sim/val"))
+    ap.add_argument("--preset", default="av2")
+    ap.add_argument("--batch", type=int, default=32)
+    args = ap.parse_args(argv)
+    rows, extra = profile(args.preset, args.batch, args.data)
+    for k, v in extra.items():
+        print(f"{k}: {v:.1f}" if isinstance(v, float) else f"{k}: {v}")
+    write(f"profile_{args.preset}", rows, ["what", "seconds", "share %"], extra)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
