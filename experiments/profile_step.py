@@ -3,7 +3,9 @@ executed XLA op mapped to its HLO instruction, summed by kind (fusions holding a
 vs. the rest) and by model part (encoder scan, map encoder, motion encoder, decoder...).
 
 It explains the utilisation column of ``bench_model``: the share of the step spent in
-matmul fusions, and the FLOP rate inside them, bound what a step can reach.
+matmul fusions, and the FLOP rate inside them, bound what a step can reach. Tracing adds
+a cost to every op (the traced sum runs ~30% over an untraced step, both are printed),
+so read the shares as approximate and the rate inside matmul fusions as a lower bound.
 
     python -m experiments.profile_step [--preset av2] [--batch 32]
 """
@@ -15,6 +17,7 @@ import gzip
 import json
 import re
 import tempfile
+import time
 from collections import defaultdict
 from pathlib import Path
 
@@ -64,6 +67,10 @@ def profile(preset_name: str, batch: int, data_root: Path) -> tuple[list[dict], 
     state = trainer.init(b)
     state, parts = trainer.train_step(state, b)  # compile
     jax.block_until_ready(parts)
+    t = time.perf_counter()
+    state, parts = trainer.train_step(state, b)
+    jax.block_until_ready(parts)
+    untraced = time.perf_counter() - t
     ops = hlo_ops(trainer.train_step.lower(state, b).compile().as_text())
     with tempfile.TemporaryDirectory() as tmp:
         jax.profiler.start_trace(tmp)
@@ -98,7 +105,8 @@ def profile(preset_name: str, batch: int, data_root: Path) -> tuple[list[dict], 
     extra = {
         "preset": preset_name,
         "batch": batch,
-        "traced step s": total,
+        "untraced step s": untraced,
+        "traced step s (sum of op times)": total,
         "executed matmul GFLOP": loss_flops / 1e9,
         "GFLOP/s inside matmul fusions": loss_flops / mm / 1e9,
         "measured matmul GFLOP/s": rate / 1e9,
