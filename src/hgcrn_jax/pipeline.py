@@ -15,7 +15,7 @@ dropped, those of dropped lanes included.
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -68,6 +68,9 @@ def full_budgets(data: dict[str, np.ndarray], batch_size: int) -> EdgeBudgets:
     return EdgeBudgets(batch_size, *sizes)
 
 
+RowMap = Callable[[np.ndarray, np.ndarray], np.ndarray]  # (scenario, local) -> global row
+
+
 def _lane_index(lane_mask: np.ndarray, budget: int) -> np.ndarray:
     """lane_mask (B, L) -> (B, L) row of each lane node in the packed array, scenario
     after scenario; ``budget`` (the sentinel) for empty slots and lanes over budget."""
@@ -78,8 +81,8 @@ def _lane_index(lane_mask: np.ndarray, budget: int) -> np.ndarray:
 def _pack_edges(
     e: np.ndarray,
     m: np.ndarray,
-    to_src,
-    to_tgt,
+    to_src: RowMap,
+    to_tgt: RowMap,
     budget: int,
     sent_src: int,
     sent_tgt: int,
@@ -139,13 +142,13 @@ def pack(rows: dict[str, np.ndarray], budgets: EdgeBudgets) -> dict[str, np.ndar
         packed[lane_row[kept]] = v[kept]
         out[k] = packed
     over = 0
-    for name, (off, sent) in sides.items():
+    for name, (maps, sent) in sides.items():
         e, m = rows[name], rows[name + "_mask"]
         if e.ndim == 3:  # static e0: (B, 2, E) -> one list
             e, m = e[:, None], m[:, None]
         es, ms = [], []
         for j in range(e.shape[1]):  # snapshots (e1, e3) or map relations
-            ej, mj, o = _pack_edges(e[:, j], m[:, j], *off, getattr(budgets, name), *sent)
+            ej, mj, o = _pack_edges(e[:, j], m[:, j], *maps, getattr(budgets, name), *sent)
             es.append(ej)
             ms.append(mj)
             over += o
