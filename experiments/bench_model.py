@@ -28,6 +28,7 @@ from hgcrn_jax import schema
 from hgcrn_jax.config import preset
 from hgcrn_jax.graph.build import build_graph
 from hgcrn_jax.io.av2 import list_scenario_dirs, read_scenario_dir
+from hgcrn_jax.losses import loss_fn
 from hgcrn_jax.model.hgcrn import HGCRN
 from hgcrn_jax.pipeline import fit_edge_budgets, full_budgets, pack, take
 from hgcrn_jax.train import Trainer
@@ -66,6 +67,27 @@ def jaxpr_flops(jaxpr) -> float:
     return total
 
 
+def grad_flops(model: HGCRN, cfg, params, batch) -> float:
+    """Matmul FLOPs of one gradient of the training loss (the jaxpr, scans expanded)."""
+
+    def loss(p):
+        return loss_fn(*model.apply(p, batch), batch, cfg.train)[0]
+
+    return jaxpr_flops(jax.make_jaxpr(jax.grad(loss))(params).jaxpr)
+
+
+def compiled_step(name: str, data: dict[str, np.ndarray], batch: int):
+    """A trainer of preset ``name``, its state after one (compiling) train step on the
+    first ``batch`` scenes packed to budgets fitted on ``data``, the batch, compile s."""
+    b = pack(take(data, np.arange(batch)), fit_edge_budgets(data, batch))
+    trainer = Trainer(preset(name), 1000)
+    state = trainer.init(b)
+    t = time.perf_counter()
+    state, parts = trainer.train_step(state, b)
+    jax.block_until_ready(parts)
+    return trainer, state, b, time.perf_counter() - t
+
+
 def scenes(name: str, n: int, data_root: Path) -> dict[str, np.ndarray]:
     cfg = preset(name).graph
     rows = []
@@ -86,14 +108,7 @@ def timed(f, *args, reps: int) -> float:
 
 def bench(name: str, data: dict[str, np.ndarray], batch: int, steps: int) -> dict:
     cfg = preset(name)
-    budgets = fit_edge_budgets(data, batch)
-    b = pack(take(data, np.arange(batch)), budgets)
-    trainer = Trainer(cfg, 1000)
-    state = trainer.init(b)
-    t = time.perf_counter()
-    state, parts = trainer.train_step(state, b)
-    jax.block_until_ready(parts)
-    compile_s = time.perf_counter() - t
+    trainer, state, b, compile_s = compiled_step(name, data, batch)
     # this shared machine's speed drifts by tens of percent within minutes: the matmul
     # rate is measured between the timed steps, and the highest is used (conservative)
     times, rates = [], [matmul_rate()]
@@ -106,21 +121,10 @@ def bench(name: str, data: dict[str, np.ndarray], batch: int, steps: int) -> dic
     step_s = float(np.median(times))
     rate = max(rates)
 
-    def loss(p, batch_):
-        from hgcrn_jax.losses import loss_fn
-
-        return loss_fn(*trainer.model.apply(p, batch_), batch_, cfg.train)[0]
-
-    executed = jaxpr_flops(jax.make_jaxpr(jax.grad(loss))(state["params"], b).jaxpr)
+    executed = grad_flops(trainer.model, cfg, state["params"], b)
     if cfg.model.remat:  # model FLOPs exclude the forward pass that remat recomputes
         plain = HGCRN(replace(cfg.model, remat=False), cfg.graph)
-
-        def plain_loss(p, batch_):
-            from hgcrn_jax.losses import loss_fn
-
-            return loss_fn(*plain.apply(p, batch_), batch_, cfg.train)[0]
-
-        flops_step = jaxpr_flops(jax.make_jaxpr(jax.grad(plain_loss))(state["params"], b).jaxpr)
+        flops_step = grad_flops(plain, cfg, state["params"], b)
     else:
         flops_step = executed
     xla = trainer.train_step.lower(state, b).compile().cost_analysis()

@@ -22,13 +22,9 @@ from collections import defaultdict
 from pathlib import Path
 
 import jax
-import numpy as np
 
-from experiments.bench_model import jaxpr_flops, matmul_rate, scenes
+from experiments.bench_model import compiled_step, grad_flops, matmul_rate, scenes
 from experiments.report import write
-from hgcrn_jax.losses import loss_fn
-from hgcrn_jax.pipeline import fit_edge_budgets, pack, take
-from hgcrn_jax.train import Trainer
 
 PARTS = ("map_encoder", "motion_encoder", "decoder", "encoder", "loss_fn")
 CONTROL = ("while", "call", "conditional")  # time of their bodies is counted inside
@@ -58,15 +54,8 @@ def trace_events(folder: Path) -> list[dict]:
 
 
 def profile(preset_name: str, batch: int, data_root: Path) -> tuple[list[dict], dict]:
-    from hgcrn_jax.config import preset
-
-    cfg = preset(preset_name)
     data = scenes(preset_name, batch, data_root)
-    b = pack(take(data, np.arange(batch)), fit_edge_budgets(data, batch))
-    trainer = Trainer(cfg, 1000)
-    state = trainer.init(b)
-    state, parts = trainer.train_step(state, b)  # compile
-    jax.block_until_ready(parts)
+    trainer, state, b, _ = compiled_step(preset_name, data, batch)
     t = time.perf_counter()
     state, parts = trainer.train_step(state, b)
     jax.block_until_ready(parts)
@@ -90,11 +79,8 @@ def profile(preset_name: str, batch: int, data_root: Path) -> tuple[list[dict], 
         by_kind[kind] += e["dur"] / 1e6
         by_part[next((p for p in PARTS if p in name), "other")] += e["dur"] / 1e6
 
-    def loss(p):
-        return loss_fn(*trainer.model.apply(p, b), b, cfg.train)[0]
-
     # executed FLOPs: with remat they include the recomputed forward pass
-    loss_flops = jaxpr_flops(jax.make_jaxpr(jax.grad(loss))(state["params"]).jaxpr)
+    loss_flops = grad_flops(trainer.model, trainer.cfg, state["params"], b)
     rate = matmul_rate()
     total = sum(by_kind.values())
     rows = [

@@ -78,7 +78,7 @@ class HeteroConv(nn.Module):
         # Q_z h_i is computed once per target node and gathered per edge: the same values
         # as gathering h_i first, with a matmul over N_z rows instead of every edge's
         qh: dict[int, jax.Array] = {}
-        for zt in sorted({t for _, t in (RELATIONS[r] for r in edges)}):
+        for zt in sorted({RELATIONS[r][1] for r in edges}):
             qh[zt] = part("q", zt, lambda n: nn.Dense(d, name=n))(h[zt])
         msg = [jnp.zeros_like(h[AGENT]), jnp.zeros_like(h[LANE])]
         for r, e in edges.items():

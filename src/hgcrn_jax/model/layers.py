@@ -13,8 +13,7 @@ Array = jax.Array
 
 class PartsDense(nn.Module):
     """``Dense(features)(concatenate(parts, -1))`` without the concatenation: one kernel
-    of shape (sum of widths, features), as Dense would hold, applied part by part. Parts
-    of width <= 4 (coordinate offsets) are multiplied out element-wise, not by a matmul."""
+    of shape (sum of widths, features), as Dense would hold, applied part by part."""
 
     features: int
 
@@ -25,12 +24,7 @@ class PartsDense(nn.Module):
         y = self.param("bias", nn.initializers.zeros, (self.features,))
         start = 0
         for p, w in zip(parts, widths):
-            k = kernel[start : start + w]
-            if w <= 4:
-                for i in range(w):
-                    y = y + p[..., i : i + 1] * k[i]
-            else:
-                y = y + p @ k
+            y = y + p @ kernel[start : start + w]
             start += w
         return y
 
