@@ -1,0 +1,111 @@
+"""A trained run as a deployable artifact: the batch-1 inference function serialised
+with ``jax.export`` (StableHLO), its parameters and the preprocessing configuration in
+one zip file. ``serving.load_artifact`` runs it on raw AV2 scenarios with jax, numpy and
+the reading/graph modules only: no model, training or Flax code.
+
+    python -m hgcrn_jax.export --checkpoint runs/standard --out standard.hgcrn
+
+The function takes the parameters as an argument (not as constants folded into the
+program), so one artifact holds the program once and the weights once. It is lowered for
+CPU and CUDA (``--platforms``), so the same file serves on either.
+
+Artifact (zip, ``ARTIFACT_VERSION``):
+    forecast.stablehlo   jax.export serialisation of (flat params, model inputs) ->
+                         (trajectories (1, A, K, F, 2), scores (1, A, K))
+    params.npz           the parameters, {"a/b/c": array}, pickle-free
+    config.json          the run's full Config (the graph settings rebuild its arrays)
+    artifact.json        version, temperature, platforms, jax version, where it came from
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import json
+import sys
+import zipfile
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from hgcrn_jax.checkpoints import quiet_checkpoint_logs
+from hgcrn_jax.errors import MissingFileError, UserError
+from hgcrn_jax.fsutil import check_output_file, write_bytes_atomic
+from hgcrn_jax.runs import flatten
+from hgcrn_jax.serving import ARTIFACT_VERSION, FILES, single_scene_inputs
+
+PLATFORMS = ("cpu", "cuda")
+
+
+def export(run: Path, out: Path, platforms: tuple[str, ...] = PLATFORMS) -> dict:
+    """Write the artifact of ``run``'s best checkpoint (or model folder) to ``out``;
+    returns its artifact.json."""
+    from hgcrn_jax.inference import load_model
+    from hgcrn_jax.model.hgcrn import HGCRN
+
+    if not Path(run).is_dir():
+        raise MissingFileError(run, "run directory does not exist")
+    check_output_file(out)
+    m = load_model(Path(run))
+    module = HGCRN(m.cfg.model, m.cfg.graph)
+    flat = flatten(m.params)
+    treedef = jax.tree.structure(m.params)
+    names = list(flat)  # the order of jax.tree leaves, which flatten walks
+
+    def forecast(flat_params: dict, inputs: dict):
+        params = jax.tree.unflatten(treedef, [flat_params[k] for k in names])
+        return module.apply(params, inputs)
+
+    inputs = single_scene_inputs(m.cfg.graph)
+    spec = jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype), (flat, inputs))
+    exported = jax.export.export(jax.jit(forecast), platforms=platforms)(*spec)
+    info = {
+        "version": ARTIFACT_VERSION,
+        "temperature": m.temperature,
+        "platforms": list(platforms),
+        "jax": jax.__version__,
+        "from_run": Path(run).name,
+        "checkpoint": {k: m.checkpoint[k] for k in ("kind", "step")},
+        "parameters": int(sum(v.size for v in flat.values())),
+    }
+    params = io.BytesIO()
+    np.savez(params, **flat)
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED) as z:
+        z.writestr(FILES["function"], bytes(exported.serialize()))
+        z.writestr(FILES["params"], params.getvalue())
+        z.writestr(FILES["config"], json.dumps(m.cfg.to_dict(), indent=1))
+        z.writestr(FILES["info"], json.dumps(info, indent=1))
+    write_bytes_atomic(out, buf.getvalue())
+    return info
+
+
+def main(argv: list[str] | None = None) -> int:
+    quiet_checkpoint_logs()
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--checkpoint", type=Path, required=True, help="a training run or model folder")
+    ap.add_argument("--out", type=Path, required=True, help="the artifact file to write")
+    ap.add_argument(
+        "--platforms",
+        nargs="+",
+        default=list(PLATFORMS),
+        help=f"platforms to lower for ({' '.join(PLATFORMS)})",
+    )
+    args = ap.parse_args(argv)
+    try:
+        info = export(args.checkpoint, args.out, tuple(args.platforms))
+    except UserError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    size = args.out.stat().st_size
+    print(
+        f"wrote {args.out} ({size / 1e6:.2f} MB; {info['parameters']} parameters; "
+        f"platforms {', '.join(info['platforms'])})",
+        file=sys.stderr,
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,74 @@
+"""The deployable artifact (export.py / serving.py): forecasts equal the live model's,
+and the loader runs without the model, training or Flax code."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import zipfile
+
+import numpy as np
+import pytest
+
+from hgcrn_jax.errors import CorruptFileError
+from hgcrn_jax.export import main as export_main
+from hgcrn_jax.serving import load_artifact
+
+LOADER = """
+import sys
+import numpy as np
+from hgcrn_jax.serving import load_artifact
+out = load_artifact(sys.argv[1]).forecast(sys.argv[2])
+np.savez(sys.argv[3], **{k + "/traj": v[0] for k, v in out.items()},
+         **{k + "/prob": v[1] for k, v in out.items()})
+banned = ("hgcrn_jax.model", "hgcrn_jax.training", "hgcrn_jax.inference", "hgcrn_jax.runs",
+          "flax", "optax", "orbax")
+print(sorted(m for m in sys.modules if m.startswith(banned)))
+"""
+
+
+def test_the_artifact_forecasts_like_the_live_model_without_model_code(
+    trained_run, av2_sample_dir, tmp_path
+):
+    from hgcrn_jax.api import Forecaster
+
+    art = tmp_path / "model.hgcrn"
+    assert export_main(["--checkpoint", str(trained_run), "--out", str(art)]) == 0
+    with zipfile.ZipFile(art) as z:
+        assert sorted(z.namelist()) == sorted(
+            ["artifact.json", "config.json", "forecast.stablehlo", "params.npz"]
+        )
+        info = json.loads(z.read("artifact.json"))
+    assert info["platforms"] == ["cpu", "cuda"] and info["checkpoint"]["kind"] == "best"
+    got = tmp_path / "got.npz"
+    proc = subprocess.run(
+        [sys.executable, "-c", LOADER, str(art), str(av2_sample_dir), str(got)],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    assert proc.stdout.strip().splitlines()[-1] == "[]"  # no model, training or Flax module
+    live = Forecaster.from_run(trained_run).forecast(av2_sample_dir)
+    with np.load(got) as z:
+        assert sorted(z.files) == sorted(f"{k}/{p}" for k in live for p in ("traj", "prob"))
+        for k, (traj, prob) in live.items():
+            # the same program compiled apart: equal up to float32 rounding (metres)
+            np.testing.assert_allclose(z[k + "/traj"], traj, rtol=0, atol=1e-4)
+            np.testing.assert_allclose(z[k + "/prob"], prob, rtol=0, atol=1e-5)
+
+
+def test_what_is_not_an_artifact_is_refused(tmp_path, capsys):
+    bad = tmp_path / "bad.hgcrn"
+    bad.write_bytes(b"not a zip")
+    with pytest.raises(CorruptFileError, match="not a forecasting artifact"):
+        load_artifact(bad)
+    with zipfile.ZipFile(bad, "w") as z:
+        z.writestr("artifact.json", "{}")
+    with pytest.raises(CorruptFileError, match="bad.hgcrn"):
+        load_artifact(bad)
+    out = tmp_path / "out.hgcrn"
+    assert export_main(["--checkpoint", str(tmp_path / "none"), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "run directory does not exist" in err and err.count("\n") == 1
+    assert not out.exists()
