@@ -37,6 +37,7 @@ from hgcrn_jax.evaluation import (
     softmax,
 )
 from hgcrn_jax.fsutil import write_json_atomic
+from hgcrn_jax.metric_writers import MetricWriter, create_writer
 from hgcrn_jax.model import registry
 from hgcrn_jax.model.hgcrn import HGCRN
 from hgcrn_jax.pipeline import EdgeBudgets, fit_edge_budgets, pack, take, train_batches
@@ -70,6 +71,7 @@ class Trainer:
             max(2, self.total_steps),
             t.lr_end,
         )
+        self.schedule = sched  # step -> learning rate (the training log reports it)
         self.tx = optax.chain(
             optax.clip_by_global_norm(t.grad_clip), optax.adamw(sched, weight_decay=t.weight_decay)
         )
@@ -155,13 +157,41 @@ def _fetch(pending: list[tuple[int, int, int, Any]]) -> list[float]:
     return values
 
 
-def _flush(pending: list, bar, meta: dict) -> dict:
+class _Progress:
+    """What the steps since the last read of the losses did: the scenes they trained on
+    and the wall time they took (the host's own counts: no device sync)."""
+
+    def __init__(self, writer: MetricWriter, schedule) -> None:
+        self.writer, self.schedule = writer, schedule
+        self.start, self.scenes = time.perf_counter(), 0
+
+    def report(self, pending: list, values: list[float], dropped: int) -> None:
+        now = time.perf_counter()
+        seconds, self.start = max(now - self.start, 1e-9), now
+        step = pending[-1][0]
+        self.writer.write_scalars(
+            step,
+            {
+                "train/loss": float(np.mean(values)),
+                "train/lr": float(self.schedule(step)),
+                "train/edges_dropped": dropped,
+                "perf/steps_per_s": len(values) / seconds,
+                "perf/scenes_per_s": self.scenes / seconds,
+            },
+        )
+        self.scenes = 0
+
+
+def _flush(pending: list, bar, meta: dict, progress: _Progress | None = None) -> dict:
     """Fetch the pending losses into the epoch's running sum (kept in the checkpoint
-    metadata, so a resumed epoch still reports its whole mean)."""
+    metadata, so a resumed epoch still reports its whole mean) and, with ``progress``,
+    write them to the metric writer."""
     values = _fetch(pending)
-    pending.clear()
     if values:
         bar.set_postfix(loss=f"{values[-1]:.3f}")
+        if progress is not None:
+            progress.report(pending, values, meta["dropped"])
+    pending.clear()
     return {
         **meta,
         "loss_sum": meta["loss_sum"] + float(np.sum(values)),
@@ -197,16 +227,31 @@ def train(
     trainer = Trainer(cfg, total)
     state = trainer.init(pack(take(tr, np.arange(t.batch_size)), budgets))
     latest, best = checkpoint_managers(run)
+    writer = create_writer(run)
     try:
         return _loop(
-            cfg, trainer, state, tr, val, budgets, run, latest, best, total, log, stop_after
+            cfg,
+            trainer,
+            state,
+            tr,
+            val,
+            budgets,
+            run,
+            (latest, best),
+            writer,
+            total,
+            log,
+            stop_after,
         )
     finally:  # let orbax's background threads finish before the interpreter goes down
         close(latest, best)
+        writer.close()
 
 
-def _loop(cfg, trainer, state, tr, val, budgets, run, latest, best, total, log, stop_after):
+def _loop(cfg, trainer, state, tr, val, budgets, run, managers, writer, total, log, stop_after):
     t = cfg.train
+    latest, best = managers
+    progress = _Progress(writer, trainer.schedule)
     per_epoch = len(tr["agent_mask"]) // t.batch_size
     meta = {"epoch": 0, "batch": 0, "best": None, "loss_sum": 0.0, "loss_count": 0, "dropped": 0}
     meta["seconds"] = 0.0  # training time of the state, summed over resumed invocations
@@ -234,22 +279,24 @@ def _loop(cfg, trainer, state, tr, val, budgets, run, latest, best, total, log, 
         )
         pending: list[tuple[int, int, int, Any]] = []
 
+        progress.start = time.perf_counter()  # the rates leave validation time out
         for i, batch in train_batches(tr, budgets, t.seed, epoch, start):
             meta["dropped"] += int(batch["overflow"])
+            progress.scenes += int(batch["agent_mask"][:, 0].sum())  # real, not padding
             state, parts = trainer.train_step(state, batch)
             step += 1
             pending.append((step, epoch, i, parts["loss"]))
             bar.update(1)
             meta = {**meta, "epoch": epoch, "batch": i + 1}
             if len(pending) >= LOG_EVERY:
-                meta = _flush(pending, bar, meta)
+                meta = _flush(pending, bar, meta, progress)
             if step % t.checkpoint_every == 0:
-                meta = _flush(pending, bar, meta)  # never checkpoint a non-finite loss
+                meta = _flush(pending, bar, meta, progress)  # never checkpoint a non-finite loss
                 meta["seconds"] = round(base + time.time() - t0, 1)
                 save(latest, state, meta)
             if step >= end:
                 break
-        meta = _flush(pending, bar, meta)
+        meta = _flush(pending, bar, meta, progress)
         bar.close()
         epoch_done = meta["batch"] >= per_epoch
         res = validate(trainer, state["params"], val, budgets, t.eval_max_batches)
@@ -272,6 +319,8 @@ def _loop(cfg, trainer, state, tr, val, budgets, run, latest, best, total, log, 
         save(latest, state, meta)
         with open(log_path, "a") as fh:
             fh.write(json.dumps(row) + "\n")
+        writer.write_scalars(step, {k: v for k, v in row.items() if k.startswith("val/")})
+        writer.flush()
         log(_line(row, res))
     if step < total:  # stopped by stop_after: calibrated when the run is finished
         return {"step": step, "total_steps": total, "finished": False}
