@@ -9,6 +9,10 @@ dot_general's 2*M*N*K with a scan's body multiplied by its trip count; (b) XLA's
 With remat, "model" FLOPs leave out the recomputed forward pass; "executed" count it.
 
     python -m experiments.bench_model [--presets tiny,av1,av2] [--steps 3]
+    python -m experiments.bench_model --against REV [--presets av2] [--alternations 5]
+
+``--against`` times this checkout and another git revision in one run, in turns
+(``experiments/ab.py``), and prints the ratio this / REV with its spread.
 """
 
 from __future__ import annotations
@@ -169,7 +173,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--presets", default="tiny,av1,av2")
     ap.add_argument("--batch", type=int, default=32)
     ap.add_argument("--steps", type=int, default=3)
+    ap.add_argument("--against", metavar="REV", default=None, help="A/B against a git revision")
+    ap.add_argument("--alternations", type=int, default=5, help="A/B turns per side (5)")
     args = ap.parse_args(argv)
+    if args.against:
+        return against(args)
     rows = []
     for name in args.presets.split(","):
         data = scenes(name, max(args.batch, 32), args.data)
@@ -187,6 +195,31 @@ def main(argv: list[str] | None = None) -> int:
             "batch-1 inference, 8.2-8.9 s batch-32 step",
         },
     )
+    return 0
+
+
+def against(args) -> int:
+    from experiments.ab import compare
+
+    rows = []
+    for name in args.presets.split(","):
+        res = compare(args.against, name, args.data, args.batch, args.alternations, args.steps)
+        for mode, m in res["modes"].items():
+            rows.append(
+                {
+                    "preset": name,
+                    "mode": f"train step (batch {args.batch})" if mode == "train" else "infer b1",
+                    "this s (median)": float(np.median(m["this s"])),
+                    f"{args.against} s (median)": float(np.median(m["rev s"])),
+                    "ratio this/rev": m["ratio mean"],
+                    "ratio sd": m["ratio std"],
+                    "ratio min": m["ratio min"],
+                    "ratio max": m["ratio max"],
+                    "alternations": args.alternations,
+                }
+            )
+        commit = res["commit"]
+    write("ab", rows, list(rows[0]), {"against": args.against, "commit": commit})
     return 0
 
 

@@ -61,3 +61,31 @@ def test_the_figure_grid_tiles_eval_figures(trained_run, av2_sample_dir, tmp_pat
     assert grid_main([*argv, "--count", "2", "--cols", "2"]) == 0
     img = plt.imread(out)
     assert img.shape[1] == 800 and img.shape[0] >= 400  # two 400-pixel tiles side by side
+
+
+def test_the_ab_benchmark_times_both_checkouts_in_turns_and_cleans_up(av2_sample_dir):
+    import subprocess
+
+    import numpy as np
+    import pytest
+
+    from experiments.ab import ROOT, compare
+
+    if not (ROOT / ".git").exists():
+        pytest.skip("not a git checkout: there is no other revision to compare against")
+    head = subprocess.run(
+        ["git", "-C", str(ROOT), "rev-parse", "HEAD"], capture_output=True, text=True
+    ).stdout.strip()
+    sets = ("model.hidden=16", "model.num_gcm_layers=1")
+    res = compare("HEAD", "tiny", av2_sample_dir.parent, 1, alternations=2, reps=1, sets=sets)
+    assert res["commit"] == head
+    for mode in ("train", "infer"):
+        m = res["modes"][mode]
+        assert len(m["this s"]) == len(m["rev s"]) == 2
+        assert np.isfinite(m["ratio mean"]) and 0.1 < m["ratio mean"] < 10
+    listed = subprocess.run(
+        ["git", "-C", str(ROOT), "worktree", "list"], capture_output=True, text=True
+    ).stdout
+    assert "hgcrn-ab-" not in listed  # the temporary worktree is gone
+    with pytest.raises(SystemExit, match="not a git revision"):
+        compare("no-such-rev", "tiny", av2_sample_dir.parent, 1, sets=sets)

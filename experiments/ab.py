@@ -1,0 +1,131 @@
+"""A/B speed of this checkout against another git revision, measured in one run.
+
+    python -m experiments.bench_model --against REV [--preset av2] [--alternations 5]
+
+The other revision is checked out into a temporary git worktree (removed afterwards).
+Each side runs in its own process (``ab_worker.py``) with its own ``hgcrn_jax`` on the
+path, builds the graphs of the same raw scenes with its own code and compiles once; then
+the two are timed in turns (A B, B A, A B, ...: the order alternates so a drift of the
+machine's speed favours neither), each turn the median of ``reps`` train steps and of
+``reps`` batch-1 forecasts. The ratio this / REV is taken per alternation and reported as
+its mean, standard deviation and range: below 1 means this checkout is faster.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+WORKER = Path(__file__).resolve().parent / "ab_worker.py"
+
+
+@contextmanager
+def worktree(rev: str) -> Iterator[tuple[Path, str]]:
+    """A temporary detached worktree of ``rev``: (its root, its commit)."""
+    try:
+        sha = subprocess.run(
+            ["git", "-C", str(ROOT), "rev-parse", "--verify", f"{rev}^{{commit}}"],
+            capture_output=True,
+            text=True,
+            check=True,
+        ).stdout.strip()
+    except subprocess.CalledProcessError as err:
+        raise SystemExit(f"--against {rev}: not a git revision ({err.stderr.strip()})") from err
+    tmp = Path(tempfile.mkdtemp(prefix="hgcrn-ab-"))
+    path = tmp / sha[:12]
+    subprocess.run(
+        ["git", "-C", str(ROOT), "worktree", "add", "--detach", "-q", str(path), sha],
+        check=True,
+    )
+    try:
+        yield path, sha
+    finally:
+        subprocess.run(
+            ["git", "-C", str(ROOT), "worktree", "remove", "--force", str(path)], check=False
+        )
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+class Worker:
+    """One side: a process with ``root``'s code, compiled and waiting for commands."""
+
+    def __init__(self, name: str, root: Path, setup: dict) -> None:
+        self.name = name
+        env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(root / "src"), str(root)])}
+        self.proc = subprocess.Popen(
+            [sys.executable, str(WORKER), json.dumps({**setup, "root": str(root)})],
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            text=True,
+            env=env,
+            cwd=root,
+        )
+        self._read()  # {"ready": true} once compiled
+
+    def _read(self) -> dict:
+        line = self.proc.stdout.readline()
+        if not line:
+            raise SystemExit(f"the {self.name} side ended early (exit {self.proc.wait()})")
+        return json.loads(line)
+
+    def time(self, cmd: str, reps: int) -> float:
+        """Median seconds of ``reps`` runs of ``cmd`` (train | infer)."""
+        self.proc.stdin.write(json.dumps({"cmd": cmd, "reps": reps}) + "\n")
+        self.proc.stdin.flush()
+        return float(np.median(self._read()["seconds"]))
+
+    def close(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.stdin.write(json.dumps({"cmd": "quit"}) + "\n")
+            self.proc.stdin.flush()
+            self.proc.wait()
+
+
+def compare(
+    rev: str,
+    preset: str,
+    data: Path,
+    batch: int,
+    alternations: int = 5,
+    reps: int = 3,
+    sets: tuple[str, ...] = (),
+) -> dict:
+    """Time this checkout ("this") and ``rev`` in turns; returns the medians per
+    alternation and the ratio this / rev per mode."""
+    setup = {"preset_name": preset, "sets": list(sets), "data": str(data.resolve()), "batch": batch}
+    with worktree(rev) as (other, sha):
+        sides = {}
+        try:
+            sides["this"] = Worker("this", ROOT, setup)
+            sides["rev"] = Worker(rev, other, setup)
+            times = {m: {"this": [], "rev": []} for m in ("train", "infer")}
+            for i in range(alternations):
+                order = ("this", "rev") if i % 2 == 0 else ("rev", "this")
+                for name in order:
+                    times["train"][name].append(sides[name].time("train", reps))
+                    times["infer"][name].append(sides[name].time("infer", 5 * reps))
+        finally:
+            for w in sides.values():
+                w.close()
+    out = {"against": rev, "commit": sha, "preset": preset, "batch": batch, "modes": {}}
+    for mode, t in times.items():
+        r = np.array(t["this"]) / np.array(t["rev"])
+        out["modes"][mode] = {
+            "this s": t["this"],
+            "rev s": t["rev"],
+            "ratio mean": float(r.mean()),
+            "ratio std": float(r.std(ddof=1)) if len(r) > 1 else 0.0,
+            "ratio min": float(r.min()),
+            "ratio max": float(r.max()),
+        }
+    return out
