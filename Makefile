@@ -12,7 +12,7 @@ PREP_ARGS ?=
 TRAIN_ARGS ?=
 export PYTHONUNBUFFERED := 1
 
-.PHONY: install data preprocess train eval test lint bench bench-preprocess clean \
+.PHONY: install data data-av1 preprocess train eval test lint bench bench-preprocess clean \
 	standard quality realism sweep
 
 install: $(STAMP)
@@ -27,6 +27,10 @@ $(STAMP): pyproject.toml
 data: $(DATA)/test/manifest.json
 $(DATA)/test/manifest.json: | $(STAMP)
 	$(BIN)/python -m data_prep.simulate --out $(DATA) $(SIM_ARGS)
+
+# The embedded data in the Argoverse 1 layout (CSVs + city vector maps) in data/sim-av1.
+data-av1: $(DATA)/test/manifest.json | $(STAMP)
+	$(BIN)/python -m data_prep.to_av1 --data $(DATA) --out $(DATA)-av1
 
 # Padded graph shards for every split.
 preprocess: $(PROC)/$(PRESET)/test/manifest.json

@@ -1,8 +1,9 @@
-"""Preprocess AV2-format splits into padded graph shards.
+"""Preprocess AV2- or AV1-format splits into padded graph shards.
 
     python -m data_prep.preprocess --data data/sim --out data/processed/tiny --preset tiny
     python -m data_prep.preprocess --data AV2_ROOT --out OUT --preset av2 --workers 2
     python -m data_prep.preprocess --data data/sim --preset av2 --fit-budgets
+    python -m data_prep.preprocess --data AV1_ROOT --preset av1   # <split>/data/*.csv
 
 ``--data`` is a dataset root holding split folders (train/val/test), or one split folder.
 A rerun skips finished shards; ``--num-shards N --shard-index K`` processes every N-th
@@ -29,7 +30,7 @@ from hgcrn_jax.config import Config, GraphConfig, add_config_args, config_from_a
 from hgcrn_jax.errors import InputError, MissingFileError, UserError
 from hgcrn_jax.fsutil import ensure_dir, write_json_atomic
 from hgcrn_jax.graph.build import build_graph
-from hgcrn_jax.io.av2 import list_scenario_dirs, read_scenario_dir
+from hgcrn_jax.io import formats
 from hgcrn_jax.shards import (
     MANIFEST,
     read_record,
@@ -42,13 +43,17 @@ from hgcrn_jax.shards import (
 SPLITS = ("train", "val", "test")
 
 
-def process_shard(dirs: list[str], cfg: GraphConfig, out: str, plan: dict) -> dict:
+def process_shard(
+    dirs: list[str], cfg: GraphConfig, out: str, plan: dict, fmt: str = "av2"
+) -> dict:
     """Build and write one shard, then its record (``plan``: the build id, shard size,
-    index and input folder names it proves; ids, skipped inputs and stats are added)."""
+    index and input names it proves; ids, skipped inputs and stats are added). ``fmt``:
+    the dataset format of the inputs (``io.formats``)."""
+    read = formats.get(fmt).read
     rows, ids, skipped, stats = [], [], [], []
     for d in dirs:
         try:
-            scen, lmap = read_scenario_dir(d)
+            scen, lmap = read(Path(d))
             arrays, st = build_graph(scen, lmap, cfg, source=d)
         except InputError as err:
             skipped.append({"scenario": Path(d).name, "reason": str(err)})
@@ -96,11 +101,14 @@ def preprocess_split(
     num_shards: int = 1,
     shard_index: int = 0,
     log=lambda msg: print(msg, file=sys.stderr),
+    fmt: str = "auto",
 ) -> dict | None:
     """Preprocess one split into shards and a manifest (None while other jobs of an
     array still work on it). Existing shards are reused only when they prove to be the
-    planned shard (``shards.stale_reason``); any other is rebuilt, and said so."""
-    dirs = [str(d) for d in list_scenario_dirs(split_dir)]
+    planned shard (``shards.stale_reason``); any other is rebuilt, and said so. ``fmt``:
+    av1 | av2 | auto (told from the split's layout)."""
+    form = dataset_format(split_dir, cfg, fmt)
+    dirs = [str(d) for d in form.list(split_dir)]
     if not dirs:
         raise MissingFileError(split_dir, "no scenario folders to preprocess")
     chunks = [dirs[i : i + shard_size] for i in range(0, len(dirs), shard_size)]
@@ -138,7 +146,7 @@ def preprocess_split(
         file=sys.stderr,
         disable=None,
     )
-    jobs = [(chunks[i], cfg.graph, str(out_dir / names[i]), plans[i]) for i in todo]
+    jobs = [(chunks[i], cfg.graph, str(out_dir / names[i]), plans[i], form.name) for i in todo]
     if workers > 1 and len(jobs) > 1:
         with ProcessPoolExecutor(
             workers,
@@ -204,7 +212,15 @@ def _describe(v: np.ndarray) -> dict:
     }
 
 
-def fit_budgets(split_dir: Path, cfg: Config, limit: int, quantile: float) -> dict:
+def dataset_format(split_dir: Path, cfg: Config, fmt: str) -> formats.DatasetFormat:
+    """The format of ``split_dir``; refused where its time steps are not the preset's."""
+    g = cfg.graph
+    return formats.for_steps(split_dir, g.num_observed, g.num_future, fmt, cfg.preset)
+
+
+def fit_budgets(
+    split_dir: Path, cfg: Config, limit: int, quantile: float, fmt: str = "auto"
+) -> dict:
     """Sizes with unbounded budgets over ``limit`` scenarios -> budgets at ``quantile``."""
     big = GraphConfig(
         **{
@@ -218,9 +234,10 @@ def fit_budgets(split_dir: Path, cfg: Config, limit: int, quantile: float) -> di
         }
     )
     rows = []
-    for d in tqdm(list_scenario_dirs(split_dir)[:limit], desc="fit budgets", file=sys.stderr):
+    form = dataset_format(split_dir, cfg, fmt)
+    for d in tqdm(form.list(split_dir)[:limit], desc="fit budgets", file=sys.stderr):
         try:
-            scen, lmap = read_scenario_dir(d)
+            scen, lmap = form.read(d)
             arr, st = build_graph(scen, lmap, big, source=str(d))
         except InputError:
             continue
@@ -257,6 +274,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--data", type=Path, default=Path("data/sim"), help="dataset root or split")
     ap.add_argument("--out", type=Path, default=None, help="output root (data/processed/PRESET)")
     add_config_args(ap)
+    ap.add_argument(
+        "--format",
+        choices=formats.CHOICES,
+        default="auto",
+        help="dataset format (auto: AV2 scenario folders or AV1 sequence CSVs, from the layout)",
+    )
     ap.add_argument("--shard-size", type=int, default=64, help="scenarios per shard (64)")
     ap.add_argument("--workers", type=int, default=2, help="processes (2)")
     ap.add_argument("--num-shards", type=int, default=1, help="job-array size (1)")
@@ -280,14 +303,25 @@ def main(argv: list[str] | None = None) -> int:
     splits = [s for s in SPLITS if (args.data / s).is_dir()]
     pairs = [(args.data / s, out / s) for s in splits] or [(args.data, out / args.data.name)]
     if args.fit_budgets:
-        res = fit_budgets(pairs[0][0], cfg, args.fit_limit, 99.0)
+        try:
+            res = fit_budgets(pairs[0][0], cfg, args.fit_limit, 99.0, args.format)
+        except UserError as err:
+            print(f"error: {err}", file=sys.stderr)
+            return 2
         print(json.dumps(res, indent=1))
         return 0
     code = 0
     for src, dst in pairs:
         try:
             m = preprocess_split(
-                src, dst, cfg, args.shard_size, args.workers, args.num_shards, args.shard_index
+                src,
+                dst,
+                cfg,
+                args.shard_size,
+                args.workers,
+                args.num_shards,
+                args.shard_index,
+                fmt=args.format,
             )
         except UserError as err:  # this split fails; the others go on
             print(f"error: {err}", file=sys.stderr)

@@ -271,7 +271,8 @@ def test_preprocess_of_an_empty_folder_is_an_error(tmp_path, capsys):
     (tmp_path / "empty").mkdir()
     rc = prep.main(["--data", str(tmp_path / "empty"), "--out", str(tmp_path / "o")])
     err = capsys.readouterr().err
-    assert rc == 2 and "no scenario folders to preprocess" in err and "Traceback" not in err
+    assert rc == 2 and "neither AV2 scenario folders nor AV1 sequence CSVs" in err
+    assert err.count("\n") == 1 and "Traceback" not in err
 
 
 def test_bad_outputs_and_missing_data_give_one_line_errors(split, tmp_path, capsys):

@@ -1,7 +1,7 @@
 """The Python API: load a trained run once, forecast raw AV2 scenarios in city coordinates.
 
 from hgcrn_jax.api import Forecaster
-fc = Forecaster.from_run("runs/default")
+fc = Forecaster.from_run("runs/default")   # or Forecaster.pretrained(): the shipped model
 out = fc.forecast("path/to/scenario_dir")   # {track_id: (trajectories, probabilities)}
 traj, prob = out[focal_track_id]            # (K, 60, 2) city frame, (K,) summing to 1
 """
@@ -17,7 +17,7 @@ from hgcrn_jax import schema
 from hgcrn_jax.config import Config
 from hgcrn_jax.evaluation import softmax
 from hgcrn_jax.graph.build import build_graph
-from hgcrn_jax.io.av2 import read_scenario_dir
+from hgcrn_jax.io.formats import read_any
 from hgcrn_jax.pipeline import full_budgets, pack
 from hgcrn_jax.submission import to_city
 
@@ -36,6 +36,13 @@ class Forecaster:
         m = load_model(Path(run))
         return Forecaster(m.cfg, m.predict, m.params, m.temperature)
 
+    @staticmethod
+    def pretrained(name: str = "standard") -> Forecaster:
+        """A model that ships with the package (``hgcrn_jax.pretrained``): no training."""
+        from hgcrn_jax import pretrained
+
+        return Forecaster.from_run(pretrained.path(name))
+
     def predict_arrays(
         self, arrays: dict[str, np.ndarray], source: str = "<arrays>"
     ) -> tuple[np.ndarray, np.ndarray]:
@@ -52,8 +59,9 @@ class Forecaster:
         self, scenario_dir: str | Path, all_agents: bool = False
     ) -> dict[str, tuple[np.ndarray, np.ndarray]]:
         """Forecasts of the focal and every scored track (every observed agent with
-        ``all_agents``) of a raw AV2 scenario directory, in city coordinates."""
-        scen, lmap = read_scenario_dir(scenario_dir)
+        ``all_agents``) of a raw scenario, in city coordinates: an AV2 scenario directory,
+        or an AV1 sequence CSV (its city map found as ``io.av1.find_maps_dir`` says)."""
+        scen, lmap = read_any(scenario_dir)
         arrays, _ = build_graph(scen, lmap, self.cfg.graph, source=str(scenario_dir))
         traj, prob = self.predict_arrays(arrays, str(scenario_dir))
         city = to_city(traj[None], arrays["origin"][None], arrays["rotation"][None])[0]

@@ -16,7 +16,7 @@ from hgcrn_jax import metrics, schema
 from hgcrn_jax.config import Config
 from hgcrn_jax.errors import InputError, MissingFileError
 from hgcrn_jax.graph.build import build_graph
-from hgcrn_jax.io.av2 import list_scenario_dirs, read_scenario_dir
+from hgcrn_jax.io import formats
 from hgcrn_jax.pipeline import EdgeBudgets, eval_batches
 from hgcrn_jax.scenario import ROAD_USERS, STEP_S
 from hgcrn_jax.shards import MANIFEST, load_split, read_manifest
@@ -178,18 +178,22 @@ def load_data(
         if not len(data["agent_mask"]):
             raise InputError(path, "the preprocessed split holds no scenario")
         src = Path(read_manifest(path).get("source", ""))
-        raw = [src / str(i) if (src / str(i)).is_dir() else None for i in data["scenario_id"]]
+        raw = [formats.find_item(src, str(i)) for i in data["scenario_id"]]
         return data, [], raw
     if not path.is_dir():
         raise MissingFileError(path, "data directory does not exist")
-    dirs = list_scenario_dirs(path)
+    g = cfg.graph
+    form = formats.for_steps(path, g.num_observed, g.num_future, preset=cfg.preset)
+    dirs = form.list(path)
     rows, skipped, raw = [], [], []
     for d in tqdm(dirs, desc="preprocess", unit="scen", file=sys.stderr, disable=None):
         try:
-            scen, lmap = read_scenario_dir(d)
+            scen, lmap = form.read(d)
             arrays, _ = build_graph(scen, lmap, cfg.graph, source=str(d))
         except InputError as err:
-            skipped.append({"scenario": d.name, "reason": str(err)})
+            skipped.append(
+                {"scenario": d.stem if d.suffix == ".csv" else d.name, "reason": str(err)}
+            )
             continue
         rows.append(arrays)
         raw.append(d)
@@ -197,6 +201,6 @@ def load_data(
         raise MissingFileError(
             path,
             "no readable scenario: neither a preprocessed split (with "
-            "manifest.json) nor a folder of AV2 scenario folders",
+            "manifest.json) nor a folder of AV2 scenario folders or AV1 sequence CSVs",
         )
     return schema.stack(rows, cfg.graph), skipped, raw

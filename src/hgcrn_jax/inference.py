@@ -16,7 +16,7 @@ from hgcrn_jax.config import Config
 from hgcrn_jax.ensemble import combine, members, predict_members
 from hgcrn_jax.evaluation import eligible, load_data, predict_split, score, softmax, truncation
 from hgcrn_jax.fsutil import check_output_file, ensure_dir
-from hgcrn_jax.io.av2 import read_scenario_dir
+from hgcrn_jax.io.formats import read_any
 from hgcrn_jax.metrics import per_agent
 from hgcrn_jax.pipeline import EdgeBudgets
 from hgcrn_jax.runs import load_trained
@@ -148,7 +148,7 @@ def _plots(data, city, probs, raw, plot_dir: Path, max_plots: int) -> list[str]:
             break
         if d is None:
             continue
-        scen, lmap = read_scenario_dir(d)
+        scen, lmap = read_any(d)
         title = None
         if focal[i, 0]:
             gt = to_city(

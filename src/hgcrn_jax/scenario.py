@@ -112,12 +112,14 @@ class Scenario:
 
 @dataclass(frozen=True)
 class LaneSegment:
-    """One AV2 lane segment. Polylines are (M, 3) float64 (x, y, z), in driving order."""
+    """One lane segment. Polylines are (M, 3) float64 (x, y, z), in driving order. AV1
+    maps have centerlines only: their boundaries are None, and nothing in graph building
+    reads them (the figures draw them where they exist)."""
 
     id: int
     centerline: np.ndarray  # (M, 3)
-    left_boundary: np.ndarray  # (Ml, 3)
-    right_boundary: np.ndarray  # (Mr, 3)
+    left_boundary: np.ndarray | None  # (Ml, 3); None in AV1
+    right_boundary: np.ndarray | None  # (Mr, 3); None in AV1
     predecessors: tuple[int, ...]
     successors: tuple[int, ...]
     left_neighbor_id: int | None
@@ -126,6 +128,8 @@ class LaneSegment:
     lane_type: str  # one of LANE_TYPES
     left_mark_type: str = "NONE"
     right_mark_type: str = "NONE"
+    turn_direction: str = "NONE"  # AV1: NONE | LEFT | RIGHT
+    has_traffic_control: bool = False  # AV1
 
 
 @dataclass(frozen=True)
@@ -160,6 +164,8 @@ class LaneMap:
                 raise InvalidValuesError(source, f"lane key {key} != id {seg.id}")
             for name in ("centerline", "left_boundary", "right_boundary"):
                 arr = getattr(seg, name)
+                if arr is None and name != "centerline":
+                    continue  # AV1: centerlines only
                 if arr.ndim != 2 or arr.shape[1] != 3 or arr.shape[0] < 2:
                     raise InvalidValuesError(source, f"lane {key} {name} has shape {arr.shape}")
                 if not np.all(np.isfinite(arr)):

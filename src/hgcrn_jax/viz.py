@@ -30,7 +30,7 @@ def plot_scenario(
     """forecasts (K, T, 2) and probs (K,) of the focal agent, in city coordinates."""
     fig, ax = plt.subplots(figsize=(FIG_INCHES, FIG_INCHES), dpi=DPI)
     for seg in lmap.lane_segments.values():
-        for b in (seg.left_boundary, seg.right_boundary):
+        for b in (x for x in (seg.left_boundary, seg.right_boundary) if x is not None):
             ax.plot(b[:, 0], b[:, 1], color="0.75", lw=0.8, zorder=1)
         ax.plot(seg.centerline[:, 0], seg.centerline[:, 1], color="0.85", lw=0.6, ls="--", zorder=1)
     for c in lmap.pedestrian_crossings.values():

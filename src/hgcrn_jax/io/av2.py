@@ -321,6 +321,8 @@ def map_to_json(lmap: LaneMap) -> dict[str, Any]:
     """The AV2 map JSON structure (keys in the order the real files use)."""
     lanes = {}
     for lid, s in lmap.lane_segments.items():
+        if s.left_boundary is None or s.right_boundary is None:
+            raise ValueError(f"lane {lid} has a centerline only (AV1); AV2 maps need boundaries")
         lanes[str(lid)] = {
             "centerline": _points(s.centerline),
             "id": int(s.id),
