@@ -8,11 +8,12 @@ PROC ?= data/processed
 PRESET ?= tiny
 RUN ?= runs/default
 SIM_ARGS ?=
+FORMAT ?= av2
 PREP_ARGS ?=
 TRAIN_ARGS ?=
 export PYTHONUNBUFFERED := 1
 
-.PHONY: install data data-av1 preprocess train eval test lint bench bench-preprocess clean \
+.PHONY: install data preprocess train eval test lint bench bench-preprocess clean \
 	standard quality realism sweep
 
 install: $(STAMP)
@@ -24,13 +25,13 @@ $(STAMP): pyproject.toml
 	touch $@
 
 # The embedded dataset (SUMO on real road networks, AV2 format).
+# FORMAT=av1 also writes it in the Argoverse 1 layout (CSVs + city vector maps) in $(DATA)-av1.
 data: $(DATA)/test/manifest.json
+ifeq ($(FORMAT),av1)
+	$(BIN)/python -m data_prep.to_av1 --data $(DATA) --out $(DATA)-av1
+endif
 $(DATA)/test/manifest.json: | $(STAMP)
 	$(BIN)/python -m data_prep.simulate --out $(DATA) $(SIM_ARGS)
-
-# The embedded data in the Argoverse 1 layout (CSVs + city vector maps) in data/sim-av1.
-data-av1: $(DATA)/test/manifest.json | $(STAMP)
-	$(BIN)/python -m data_prep.to_av1 --data $(DATA) --out $(DATA)-av1
 
 # Padded graph shards for every split.
 preprocess: $(PROC)/$(PRESET)/test/manifest.json
@@ -40,9 +41,12 @@ $(PROC)/$(PRESET)/test/manifest.json: $(DATA)/test/manifest.json | $(STAMP)
 train: $(PROC)/$(PRESET)/test/manifest.json | $(STAMP)
 	$(BIN)/python -m hgcrn_jax.train --data $(PROC)/$(PRESET) --preset $(PRESET) --run-dir $(RUN) $(TRAIN_ARGS)
 
+# EVAL_SPLIT=val for AV1-format data, whose test split has no future to score.
+EVAL_SPLIT ?= test
+SUBMISSION ?= $(RUN)/submission_$(EVAL_SPLIT).$(if $(filter av1,$(PRESET)),h5,parquet)
 eval: | $(STAMP)
-	$(BIN)/python -m hgcrn_jax.eval --checkpoint $(RUN) --data $(PROC)/$(PRESET) --split test \
-		--plot-dir $(RUN)/figures --submission $(RUN)/submission_test.parquet
+	$(BIN)/python -m hgcrn_jax.eval --checkpoint $(RUN) --data $(PROC)/$(PRESET) --split $(EVAL_SPLIT) \
+		--plot-dir $(RUN)/figures --submission $(SUBMISSION)
 
 # The standard recipe (about 2 hours on 2 cores): the tiny preset's data, a wider and
 # deeper model trained three times as long; then its eval and its model folder.

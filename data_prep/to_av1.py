@@ -1,13 +1,14 @@
 """Write AV2-format scenarios (the embedded simulated data) in the Argoverse 1 layout, so
 the whole AV1 path runs here without AV1 data.
 
-    python -m data_prep.to_av1 --data data/sim --out data/sim-av1     (make data-av1)
+    python -m data_prep.to_av1 --data data/sim --out data/sim-av1     (make data FORMAT=av1)
 
 Each 11 s AV2 scenario becomes one 5 s AV1 sequence: the last 2 s of its history and the
 first 3 s of its future (steps 30-79 of 110; the focal track is the AGENT, the AV stays
 the AV, every other track observed in the window is OTHERS), in
 ``<out>/<split>/data/<n>.csv`` with n counting from 1 in the split's sorted order. As in
-AV1, the test split keeps the 2 observed seconds only. Every city's lanes, the union over
+AV1, the test split keeps the 2 observed seconds only. Each split gets a
+``manifest.json`` (source, count, window). Every city's lanes, the union over
 its scenarios' map crops (by lane id; where crops of one lane differ, the longest
 centerline is kept), become one pruned-style vector map,
 ``<out>/hd_maps/map_files/pruned_argoverse_<CITY>_<k>_vector_map.xml``.
@@ -23,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from hgcrn_jax.errors import MissingFileError, UserError
+from hgcrn_jax.fsutil import write_json_atomic
 from hgcrn_jax.io import av1, av2
 from hgcrn_jax.scenario import LaneMap, LaneSegment, Scenario
 
@@ -80,6 +82,16 @@ def convert(data: Path, out: Path, log=lambda m: print(m, file=sys.stderr)) -> d
             )
             _merge(cities.setdefault(scen.city, {}), lmap)
         written[split] = n
+        write_json_atomic(
+            out / split / "manifest.json",
+            {
+                "format": "av1",
+                "source": str(src),
+                "sequences": n,
+                "window": "AV2 steps 30-79: 20 observed, 30 future"
+                + (" (future left out, as AV1's test split)" if split == "test" else ""),
+            },
+        )
         log(f"{split}: {n} sequences")
     for k, (city, lanes) in enumerate(sorted(cities.items()), start=1):
         name = av1.MAP_GLOB.format(city=city).replace("*", str(k))

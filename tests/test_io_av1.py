@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 from dataclasses import replace
 
+import h5py
 import numpy as np
 import pandas as pd
 import pytest
@@ -87,6 +88,10 @@ def test_bad_sequences_are_refused_naming_the_file(tmp_path):
     df.loc[df["OBJECT_TYPE"] == "AV", "OBJECT_TYPE"] = "AGENT"
     df.to_csv(path, index=False)
     with pytest.raises(InvalidValuesError, match="2 AGENT tracks"):
+        av1.read_sequence(path)
+    df.loc[df["OBJECT_TYPE"] == "AGENT", "OBJECT_TYPE"] = "OTHERS"
+    df.to_csv(path, index=False)
+    with pytest.raises(InvalidValuesError, match=r"2\.csv: 0 AGENT tracks; AV1 has exactly one"):
         av1.read_sequence(path)
     df.loc[0, "OBJECT_TYPE"] = "CAR"
     df.to_csv(path, index=False)
@@ -177,14 +182,17 @@ def test_the_av1_preset_end_to_end_on_converted_simulated_data(tiny_sim, tmp_pat
     res, _ = tiny_sim
     sims = res.scenarios
     raw = tmp_path / "av2"
-    for name, items in {"train": sims[: max(8, len(sims) - 4)], "val": sims[-4:]}.items():
+    splits = {"train": sims[: max(8, len(sims) - 4)], "val": sims[-4:], "test": sims[-2:]}
+    for name, items in splits.items():
         for s in items:
             av2.write_scenario_dir(s.scenario, s.lane_map, raw / name)
     root = tmp_path / "av1"
     assert convert(raw, root, log=lambda *_: None) == {
         "train": len(list((raw / "train").iterdir())),
         "val": 4,
+        "test": 2,
     }
+    assert json.loads((root / "test" / "manifest.json").read_text())["sequences"] == 2
     assert len(list((root / "hd_maps" / "map_files").glob("*.xml"))) == 1
     av1.load_city_map.cache_clear()
     cfg_args = [
@@ -224,12 +232,109 @@ def test_the_av1_preset_end_to_end_on_converted_simulated_data(tiny_sim, tmp_pat
     train(cfg, proc, run, log=lambda *_: None)
     out = tmp_path / "eval.json"
     argv = ["--checkpoint", str(run), "--data", str(root / "val"), "--out", str(out)]
-    assert ev.main([*argv, "--plot-dir", str(tmp_path / "fig"), "--max-plots", "1"]) == 0
+    h5 = tmp_path / "sub.h5"
+    figs = ["--plot-dir", str(tmp_path / "fig"), "--max-plots", "1"]
+    assert ev.main([*argv, *figs, "--submission", str(h5)]) == 0
     got = json.loads(out.read_text())
-    assert got["metrics"]["model/focal"]["count"] == 4
+    m = got["metrics"]["model/focal"]
+    assert m["count"] == 4 and 0.0 <= m["DAC"] <= 1.0 and "MR@6" in m
+    with h5py.File(h5) as hf:
+        rows = hf["argoverse_forecasting"][()]
+    assert rows.shape == (4 * 6 * 30, 4)
+    assert sorted(set(rows[:, 0].astype(int))) == [1, 2, 3, 4]
+    # the test split has no future: nothing to score, a submission all the same
+    h5 = tmp_path / "test.h5"
+    test_argv = ["--checkpoint", str(run), "--data", str(proc / "test"), "--submission", str(h5)]
+    assert ev.main([*test_argv, "--out", str(tmp_path / "t.json")]) == 0
+    assert json.loads((tmp_path / "t.json").read_text())["metrics"]["model/focal"]["count"] == 0
+    with h5py.File(h5) as hf:
+        assert hf["argoverse_forecasting"].shape == (2 * 6 * 30, 4)
     assert len(list((tmp_path / "fig").glob("*.png"))) == 1
     seq = sorted((root / "val" / "data").glob("*.csv"))[0]
     fc = Forecaster.from_run(run).forecast(seq)
     focal = av1.read_sequence(seq).track_ids[0]
     traj, prob = fc[focal]
     assert traj.shape == (6, 30, 2) and np.isclose(prob.sum(), 1.0)
+
+
+def test_the_av1_submission_has_the_official_layout(tmp_path):
+    from hgcrn_jax.errors import InputError
+    from hgcrn_jax.submission import write_av1_submission
+
+    rng = np.random.default_rng(1)
+    ids = ["7", "12", "3"]
+    traj = rng.normal(size=(3, 6, 30, 2)) * 100 + 3000.0
+    prob = rng.uniform(0.1, 1.0, (3, 6))
+    path = tmp_path / "sub.h5"
+    assert write_av1_submission(path, ids, traj, prob) == 3 * 6 * 30
+    with h5py.File(path) as hf:
+        assert list(hf) == ["argoverse_forecasting"]
+        ds = hf["argoverse_forecasting"]
+        assert ds.compression == "gzip" and ds.compression_opts == 9
+        rows = ds[()]
+    # what argoverse-api's generate_forecasting_h5 builds, row by row
+    p = prob / prob.sum(-1, keepdims=True)
+    want = [
+        [int(k), np.float32(x), np.float32(y), p[s, i // 30]]
+        for s, k in enumerate(ids)
+        for i, (x, y) in enumerate(traj[s].reshape(-1, 2))
+    ]
+    np.testing.assert_array_equal(rows, np.array(want))
+    for k in ids:
+        mine = rows[rows[:, 0] == int(k)]
+        assert mine.shape == (180, 4) and np.isclose(mine[::30, 3].sum(), 1.0)
+    with pytest.raises(InputError, match="integers"):
+        write_av1_submission(tmp_path / "x.h5", ["a", "b", "c"], traj, prob)
+    assert not (tmp_path / "x.h5").exists()
+
+
+def _random_city(rng, n_lanes: int) -> av1.CityMap:
+    """A city of ``n_lanes`` random short lanes of 10 points over a 2 km square."""
+    from hgcrn_jax.scenario import LaneMap
+
+    start = rng.uniform(0, 2000, (n_lanes, 1, 2))
+    step = rng.normal(size=(n_lanes, 1, 2)) * 3.0
+    pts = start + step * np.arange(10)[None, :, None]
+    lanes = {
+        i + 1: replace(
+            straight_road().lane_segments[1],
+            id=i + 1,
+            centerline=np.concatenate([pts[i], np.zeros((10, 1))], 1),
+            predecessors=(i,) if i else (),
+            successors=(i + 2,) if i + 1 < n_lanes else (),
+            left_neighbor_id=None,
+        )
+        for i in range(n_lanes)
+    }
+    return LaneMap(lanes)
+
+
+def test_the_spatial_index_crop_equals_a_brute_force_crop(tmp_path):
+    rng = np.random.default_rng(3)
+    lmap = _random_city(rng, 400)
+    xml = tmp_path / "m.xml"
+    av1.write_vector_map(lmap, xml)
+    city = av1.parse_vector_map(xml)
+    for _ in range(20):
+        c, r = rng.uniform(0, 2000, 2), rng.uniform(5, 300)
+        brute = {
+            lid
+            for lid, seg in lmap.lane_segments.items()
+            if (np.linalg.norm(seg.centerline[:, :2] - c, axis=1) <= r).any()
+        }
+        assert set(city.crop(c, r).lane_segments) == brute
+
+
+def test_a_city_size_map_is_parsed_once_and_cached(tmp_path, monkeypatch):
+    """20k lanes, the size of an AV1 city (times: experiments/bench_av1_map.py)."""
+    lmap = _random_city(np.random.default_rng(4), 20_000)
+    name = av1.MAP_GLOB.format(city="BIG").replace("*", "1")
+    av1.write_vector_map(lmap, tmp_path / name)
+    av1.load_city_map.cache_clear()
+    first = av1.load_city_map(tmp_path, "BIG")
+    assert first.num_lanes == 20_000
+    av1.load_city_map.cache_clear()
+    monkeypatch.setattr(av1, "parse_vector_map", lambda p: pytest.fail("parsed again"))
+    again = av1.load_city_map(tmp_path, "BIG")
+    np.testing.assert_array_equal(again.start, first.start)
+    assert len(again.crop(again.points[0], 50.0).lane_segments) >= 1

@@ -150,3 +150,27 @@ def test_trust_metrics_on_a_hand_made_road():
     np.testing.assert_array_equal(back, [[False, True, False]])  # -1 m is within the margin
     back, moving = metrics.backwards(fc, np.zeros((1, 2)), np.array([[1.0, 0.0]]), np.array([0.5]))
     assert not back.any() and not moving.any()  # a standing agent cannot go backwards
+
+
+def test_drivable_area_compliance_counts_the_modes_that_never_leave_the_lanes():
+    from hgcrn_jax.evaluation import trust
+
+    x = np.arange(2.5, 100, 5.0)  # the lane of the test above, as one scene's lane nodes
+    L = len(x)
+    t = np.linspace(0.1, 1.0, 10)[:, None]
+    modes = np.stack(
+        [
+            t * [[60.0, 0.5]],  # on the road all along
+            t * [[20.0, 30.0]],  # leaves it
+            [[200.0, 0.0]] + t * [[10.0, 0.0]],  # beyond the known map: not judged
+        ]
+    )[None, None]  # (S=1, A=1, K=3, T, 2)
+    data = {
+        "agent_type": np.zeros((1, 1), np.int64),  # a vehicle
+        "lane_mask": np.ones((1, L), bool),
+        "lane_coord": np.stack([x, np.zeros(L)], -1)[None],
+        "lane_feat": np.concatenate([np.zeros((L, 2)), np.tile([5.0, 0.0], (L, 1))], 1)[None],
+        "agent_state": np.array([[[[0.0, 0, 10.0, 0, 1.0, 0]]]]),  # (S, P=1, A, 6)
+    }
+    res = trust(data, modes, np.ones((1, 1), bool), lane_radius=123.5)
+    assert res["DAC"] == 0.5  # one of the two judged modes stays on the road

@@ -327,3 +327,15 @@ def test_workers_exit_when_the_parent_is_killed(av2_sample_dir, tmp_path):
     done = len(list(out.rglob("shard_*.npz")))
     assert done < 40, "the workers finished the job after the parent died"
     assert not list(out.rglob(".*.tmp")), "a half-written temporary was left behind"
+
+
+def test_a_raw_split_with_a_data_manifest_is_not_taken_for_a_preprocessed_one(tmp_path):
+    from hgcrn_jax.shards import is_preprocessed
+
+    assert not is_preprocessed(tmp_path)
+    (tmp_path / "manifest.json").write_text('{"split": "val", "count": 300}')  # the simulator's
+    assert not is_preprocessed(tmp_path)
+    (tmp_path / "manifest.json").write_text('{"schema_version": 2}')
+    assert is_preprocessed(tmp_path)
+    (tmp_path / "manifest.json").write_text("{")  # ours, damaged: read and reported
+    assert is_preprocessed(tmp_path)

@@ -19,7 +19,7 @@ from hgcrn_jax.graph.build import build_graph
 from hgcrn_jax.io import formats
 from hgcrn_jax.pipeline import EdgeBudgets, eval_batches
 from hgcrn_jax.scenario import ROAD_USERS, STEP_S
-from hgcrn_jax.shards import MANIFEST, load_split, read_manifest
+from hgcrn_jax.shards import is_preprocessed, load_split, read_manifest
 
 
 def constant_velocity(data: dict[str, np.ndarray], num_future: int) -> np.ndarray:
@@ -94,12 +94,13 @@ def trust(
     data: dict[str, np.ndarray], forecasts: np.ndarray, mask: np.ndarray, lane_radius: float
 ) -> dict[str, float]:
     """Off-road rates (endpoints and all points farther than ``metrics.OFFROAD_DISTANCE``
-    from every lane centerline, judged where the lane crop reaches) and the backwards-mode
-    rate, over the road users (vehicles, buses, motorcyclists, cyclists: not pedestrians,
-    who walk beside the lanes) among the agents in ``mask`` (S, A)."""
+    from every lane centerline, judged where the lane crop reaches), drivable-area
+    compliance (the share of modes with no such point) and the backwards-mode rate, over
+    the road users (vehicles, buses, motorcyclists, cyclists: not pedestrians, who walk
+    beside the lanes) among the agents in ``mask`` (S, A)."""
     mask = mask & np.isin(data["agent_type"], ROAD_USERS)
     judged_r = lane_radius - metrics.OFFROAD_DISTANCE
-    off_end = judged_end = off_pts = judged_pts = 0
+    off_end = judged_end = off_pts = judged_pts = on_modes = judged_modes = 0
     for s in np.nonzero(mask.any(1))[0]:
         lm = data["lane_mask"][s]
         mid, vec = data["lane_coord"][s][lm], data["lane_feat"][s][lm, 2:4]
@@ -108,6 +109,9 @@ def trust(
         judged_end += judged[..., -1].sum()
         off_pts += off.sum()
         judged_pts += judged.sum()
+        seen = judged.any(-1)  # (N, K) modes with a point where the map is known
+        on_modes += (seen & ~off.any(-1)).sum()
+        judged_modes += seen.sum()
     state = data["agent_state"][:, -1][mask]  # (N, 6)
     back, moving = metrics.backwards(
         forecasts[mask], state[:, :2], state[:, 4:6], np.linalg.norm(state[:, 2:4], axis=-1)
@@ -118,6 +122,9 @@ def trust(
         "offroad_endpoints": float(off_end / judged_end) if judged_end else float("nan"),
         "offroad_points": float(off_pts / judged_pts) if judged_pts else float("nan"),
         "offroad_judged": float(judged_end / n_end) if n_end else float("nan"),
+        # Argoverse 1's drivable-area compliance, with lane corridors (every judged point
+        # within OFFROAD_DISTANCE of a centerline) for AV1's drivable-area raster
+        "DAC": float(on_modes / judged_modes) if judged_modes else float("nan"),
         "backwards_modes": float(back.sum() / (moving.sum() * K)) if moving.any() else 0.0,
     }
 
@@ -173,7 +180,7 @@ def load_data(
 
     Returns the arrays, the skipped inputs, and per scenario its raw directory (for
     figures) where it can be found."""
-    if (path / MANIFEST).is_file():
+    if is_preprocessed(path):
         data = load_split(path, cfg.graph, cfg.graph_hash())
         if not len(data["agent_mask"]):
             raise InputError(path, "the preprocessed split holds no scenario")

@@ -20,7 +20,12 @@ from hgcrn_jax.io.formats import read_any
 from hgcrn_jax.metrics import per_agent
 from hgcrn_jax.pipeline import EdgeBudgets
 from hgcrn_jax.runs import load_trained
-from hgcrn_jax.submission import submission_table, to_city, write_submission
+from hgcrn_jax.submission import (
+    submission_table,
+    to_city,
+    write_av1_submission,
+    write_submission,
+)
 from hgcrn_jax.training import Trainer, init_state
 
 
@@ -128,11 +133,15 @@ def evaluate(
         pick = pick & data["agent_scored"] if all_scored else np.zeros_like(pick)
         pick[:, 0] = True  # the focal track
         s, a = np.nonzero(pick)
-        table = submission_table(
-            data["scenario_id"][s], data["agent_track_id"][s, a], city[s, a], probs[s, a]
-        )
-        write_submission(submission, table)
-        res["submission"] = {"path": str(submission), "rows": table.num_rows}
+        if Path(submission).suffix == ".h5":  # AV1: the AGENT (focal) only
+            rows = write_av1_submission(submission, data["scenario_id"], city[:, 0], probs[:, 0])
+        else:
+            table = submission_table(
+                data["scenario_id"][s], data["agent_track_id"][s, a], city[s, a], probs[s, a]
+            )
+            write_submission(submission, table)
+            rows = table.num_rows
+        res["submission"] = {"path": str(submission), "rows": rows}
     if plot_dir is not None:
         res["figures"] = _plots(data, city, probs, raw, plot_dir, max_plots)
     return res

@@ -96,7 +96,7 @@ def summarize(
 
 
 METRIC_COLUMNS = ("minADE@1", "minFDE@1", "MR@1", "minADE@6", "minFDE@6", "MR@6", "brier-minFDE@6")
-TRUST_COLUMNS = ("offroad_endpoints", "offroad_points", "backwards_modes")
+TRUST_COLUMNS = ("offroad_endpoints", "offroad_points", "DAC", "backwards_modes")
 
 
 # ------------------------------------------------------------ trust metrics (not AV2's)

@@ -94,6 +94,20 @@ def stale_reason(shard: Path, expect: dict) -> str | None:
     return None
 
 
+def is_preprocessed(split_dir: Path) -> bool:
+    """Whether ``split_dir`` is a preprocessed split: its manifest.json is ours (it has a
+    schema version), not the record of a raw data split (the simulator's, the AV1
+    converter's). A manifest that does not parse counts as ours, so reading it reports
+    the damage instead of treating the folder as raw data."""
+    path = Path(split_dir) / MANIFEST
+    if not path.is_file():
+        return False
+    try:
+        return "schema_version" in json.loads(path.read_text())
+    except ValueError:
+        return True
+
+
 def read_manifest(split_dir: Path) -> dict:
     path = Path(split_dir) / MANIFEST
     if not path.is_file():

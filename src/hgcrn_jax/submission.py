@@ -1,8 +1,14 @@
-"""Forecasts in city coordinates and the AV2 challenge submission file (numpy/pyarrow).
+"""Forecasts in city coordinates and the challenge submission files (numpy, pyarrow, h5py).
 
-The submission has one row per (scenario_id, track_id, mode) with columns ``scenario_id``,
-``track_id``, ``probability``, ``predicted_trajectory_x`` and ``predicted_trajectory_y``
-(60 floats each); for each (scenario, track) the K probabilities sum to 1.
+AV2 (``.parquet``): one row per (scenario_id, track_id, mode) with columns
+``scenario_id``, ``track_id``, ``probability``, ``predicted_trajectory_x`` and
+``predicted_trajectory_y`` (60 floats each); for each (scenario, track) the K
+probabilities sum to 1.
+
+AV1 (``.h5``), as argoverse-api's ``generate_forecasting_h5`` writes it: one dataset
+``argoverse_forecasting`` of float64 rows ``(sequence id, x, y, probability)``, K x 30
+rows per sequence (mode after mode, x and y rounded through float32), gzip level 9; the
+AGENT's forecasts only, the probabilities of a sequence summing to 1.
 """
 
 from __future__ import annotations
@@ -77,3 +83,39 @@ def submission_table(scenario_ids, track_ids, forecasts: np.ndarray, probs: np.n
 def write_submission(path: str | Path, table: pa.Table) -> None:
     with atomic_path(path) as tmp:
         pq.write_table(table, tmp)
+
+
+AV1_DATASET = "argoverse_forecasting"
+AV1_FUTURE = 30
+
+
+def av1_rows(sequence_ids, forecasts: np.ndarray, probs: np.ndarray) -> np.ndarray:
+    """(S * K * 30, 4) rows of the AV1 file: forecasts (S, K, 30, 2) city frame, probs
+    (S, K), sequence ids integers (AV1's CSV names)."""
+    S, K, T, _ = forecasts.shape
+    if T != AV1_FUTURE:
+        raise InputError("submission", f"AV1 forecasts have {AV1_FUTURE} steps, these {T}")
+    try:
+        ids = np.array([int(str(i)) for i in sequence_ids], np.float64)
+    except ValueError as err:
+        raise InputError("submission", f"AV1 sequence ids are integers ({err})") from err
+    if len(set(ids.tolist())) != len(ids):
+        raise InputError("submission", "a sequence appears twice (invalid)")
+    p = np.asarray(probs, np.float64)
+    p = p / p.sum(-1, keepdims=True)
+    xy = forecasts.astype(np.float32).astype(np.float64).reshape(S, K * T, 2)
+    rows = np.empty((S, K * T, 4), np.float64)
+    rows[..., 0] = ids[:, None]
+    rows[..., 1:3] = xy
+    rows[..., 3] = np.repeat(p, T, axis=1)
+    return rows.reshape(-1, 4)
+
+
+def write_av1_submission(path: str | Path, sequence_ids, forecasts, probs) -> int:
+    """Write the AV1 challenge h5 file; returns its row count."""
+    import h5py
+
+    rows = av1_rows(sequence_ids, forecasts, probs)
+    with atomic_path(path) as tmp, h5py.File(tmp, "w") as hf:
+        hf.create_dataset(AV1_DATASET, data=rows, compression="gzip", compression_opts=9)
+    return len(rows)
