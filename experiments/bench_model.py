@@ -31,7 +31,7 @@ from experiments.report import write
 from hgcrn_jax import schema
 from hgcrn_jax.config import preset
 from hgcrn_jax.graph.build import build_graph
-from hgcrn_jax.io.av2 import list_scenario_dirs, read_scenario_dir
+from hgcrn_jax.io.formats import list_any, read_any
 from hgcrn_jax.losses import loss_fn
 from hgcrn_jax.model.hgcrn import HGCRN
 from hgcrn_jax.pipeline import fit_edge_budgets, full_budgets, pack, take
@@ -95,8 +95,8 @@ def compiled_step(name: str, data: dict[str, np.ndarray], batch: int):
 def scenes(name: str, n: int, data_root: Path) -> dict[str, np.ndarray]:
     cfg = preset(name).graph
     rows = []
-    for d in list_scenario_dirs(data_root)[:n]:
-        scen, lmap = read_scenario_dir(d)
+    for d in list_any(data_root)[:n]:
+        scen, lmap = read_any(d)
         rows.append(build_graph(scen, lmap, cfg)[0])
     return schema.stack(rows, cfg)
 

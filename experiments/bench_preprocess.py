@@ -14,7 +14,7 @@ from pathlib import Path
 from experiments.report import write
 from hgcrn_jax.config import preset
 from hgcrn_jax.graph.build import build_graph
-from hgcrn_jax.io.av2 import list_scenario_dirs, read_scenario_dir
+from hgcrn_jax.io.formats import list_any, read_any
 
 SAMPLE = Path(__file__).resolve().parents[1].parent / "shared/data/av2"
 
@@ -24,7 +24,7 @@ def rate(dirs: list[Path], cfg) -> tuple[float, float, float]:
     t_read = t_build = 0.0
     for d in dirs:
         t0 = time.perf_counter()
-        scen, lmap = read_scenario_dir(d)
+        scen, lmap = read_any(d)
         t1 = time.perf_counter()
         build_graph(scen, lmap, cfg)
         t_build += time.perf_counter() - t1
@@ -41,9 +41,9 @@ def main(argv: list[str] | None = None) -> int:
     sets = {}
     for split in ("train", "test"):
         if (args.data / split).is_dir():
-            sets[f"embedded {split}"] = list_scenario_dirs(args.data / split)[: args.n]
+            sets[f"embedded {split}"] = list_any(args.data / split)[: args.n]
     if SAMPLE.is_dir():
-        sets["real AV2 sample (x50)"] = list_scenario_dirs(SAMPLE) * 50
+        sets["real AV2 sample (x50)"] = list_any(SAMPLE) * 50
     rows = []
     for name in ("tiny", "av1", "av2"):
         cfg = preset(name).graph

@@ -91,6 +91,11 @@ def find_item(root: str | Path, scenario_id: str) -> Path | None:
     return None
 
 
+def list_any(path: str | Path) -> list[Path]:
+    """The scenarios of a split (or one scenario) in whichever format it is."""
+    return detect(path).list(Path(path))
+
+
 def read_any(item: str | Path) -> tuple[Scenario, LaneMap]:
     """Read one raw scenario of either format (a folder: AV2; a .csv: AV1)."""
     item = Path(item)
