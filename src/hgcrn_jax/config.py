@@ -77,6 +77,7 @@ CHOICES: dict[str, tuple[str, ...]] = {
     "model.norm": ("nodes", "all", "none"),
     "train.score_loss": ("max_margin", "cross_entropy"),
     "train.loss_agents": ("dynamic", "all"),
+    "train.input": ("memory", "stream"),
 }
 PART_FIELDS = {
     "model": ("conv", "gcm", "gate", "map_encoder", "motion_encoder", "decoder"),
@@ -173,6 +174,11 @@ class TrainConfig:
     checkpoint_every: int = 200  # steps
     max_steps: int = 0  # 0: no limit beyond epochs
     eval_max_batches: int = 0  # 0: whole validation split
+    # memory: the training split loaded whole; stream: read shard by shard in a background
+    # thread (input_pipeline.py), memory bounded by 2 x shuffle_shards shards
+    input: str = "memory"
+    shuffle_shards: int = 4  # stream: shards whose scenes are shuffled together
+    budget_scenes: int = 2048  # stream: scenes the batch budgets are fitted on
 
     def __post_init__(self) -> None:
         _check_choices("train", self)

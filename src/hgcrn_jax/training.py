@@ -37,6 +37,7 @@ from hgcrn_jax.evaluation import (
     softmax,
 )
 from hgcrn_jax.fsutil import write_json_atomic
+from hgcrn_jax.input_pipeline import ShardSource, stream_batches
 from hgcrn_jax.metric_writers import MetricWriter, create_writer
 from hgcrn_jax.model import registry
 from hgcrn_jax.model.hgcrn import HGCRN
@@ -103,6 +104,42 @@ class Trainer:
         params = optax.apply_updates(state["params"], updates)
         parts = {**parts, "grad_norm": optax.tree.norm(grads)}
         return {"params": params, "opt_state": opt_state, "step": state["step"] + 1}, parts
+
+
+@dataclass
+class TrainData:
+    """The training split, loaded whole (``train.input=memory``) or streamed from its
+    shards (``stream``, ``input_pipeline``); either gives an epoch's batches from any
+    batch on, deterministic in (seed, epoch)."""
+
+    cfg: Config
+    arrays: dict[str, np.ndarray] | None = None
+    source: ShardSource | None = None
+
+    @staticmethod
+    def open(split_dir: Path, cfg: Config) -> TrainData:
+        if cfg.train.input == "stream":
+            return TrainData(cfg, source=ShardSource.open(split_dir, cfg.graph, cfg.graph_hash()))
+        return TrainData(cfg, arrays=load_split(split_dir, cfg.graph, cfg.graph_hash()))
+
+    @property
+    def num_scenarios(self) -> int:
+        return self.source.num_scenarios if self.source else len(self.arrays["agent_mask"])
+
+    def fit_sample(self) -> dict[str, np.ndarray]:
+        """What the batch budgets are fitted on: the split, or its first shards."""
+        return self.source.sample(self.cfg.train.budget_scenes) if self.source else self.arrays
+
+    def first_rows(self) -> dict[str, np.ndarray]:
+        """One batch of scenes, to build the parameter structures from."""
+        rows = self.source.sample(self.cfg.train.batch_size) if self.source else self.arrays
+        return take(rows, np.arange(self.cfg.train.batch_size))
+
+    def batches(self, budgets: EdgeBudgets, epoch: int, start: int):
+        t = self.cfg.train
+        if self.source is None:
+            return train_batches(self.arrays, budgets, t.seed, epoch, start)
+        return stream_batches(self.source, budgets, t.seed, epoch, start, t.shuffle_shards)
 
 
 def init_state(cfg: Config, budgets: EdgeBudgets, batch: dict[str, np.ndarray]):
@@ -209,10 +246,10 @@ def train(
     except (FileNotFoundError, ImportError) as err:
         raise InputError(cfg.plugins[0] if cfg.plugins else "--plugin", str(err)) from err
     registry.check(cfg)  # an unknown part is refused before any data is read
-    tr = load_split(data_root / "train", cfg.graph, cfg.graph_hash())
-    val = load_split(data_root / "val", cfg.graph, cfg.graph_hash())
     t = cfg.train
-    n_train = len(tr["agent_mask"])
+    tr = TrainData.open(data_root / "train", cfg)
+    val = load_split(data_root / "val", cfg.graph, cfg.graph_hash())
+    n_train = tr.num_scenarios
     per_epoch = n_train // t.batch_size
     if per_epoch == 0:
         raise InputError(
@@ -223,9 +260,9 @@ def train(
     total = per_epoch * t.epochs
     if t.max_steps:
         total = min(total, t.max_steps)
-    budgets = prepare_run(run, cfg, lambda: fit_edge_budgets(tr, t.batch_size))
+    budgets = prepare_run(run, cfg, lambda: fit_edge_budgets(tr.fit_sample(), t.batch_size))
     trainer = Trainer(cfg, total)
-    state = trainer.init(pack(take(tr, np.arange(t.batch_size)), budgets))
+    state = trainer.init(pack(tr.first_rows(), budgets))
     latest, best = checkpoint_managers(run)
     writer = create_writer(run)
     try:
@@ -252,7 +289,7 @@ def _loop(cfg, trainer, state, tr, val, budgets, run, managers, writer, total, l
     t = cfg.train
     latest, best = managers
     progress = _Progress(writer, trainer.schedule)
-    per_epoch = len(tr["agent_mask"]) // t.batch_size
+    per_epoch = tr.num_scenarios // t.batch_size
     meta = {"epoch": 0, "batch": 0, "best": None, "loss_sum": 0.0, "loss_count": 0, "dropped": 0}
     meta["seconds"] = 0.0  # training time of the state, summed over resumed invocations
     if latest.latest_step() is not None:
@@ -280,7 +317,7 @@ def _loop(cfg, trainer, state, tr, val, budgets, run, managers, writer, total, l
         pending: list[tuple[int, int, int, Any]] = []
 
         progress.start = time.perf_counter()  # the rates leave validation time out
-        for i, batch in train_batches(tr, budgets, t.seed, epoch, start):
+        for i, batch in tr.batches(budgets, epoch, start):
             meta["dropped"] += int(batch["overflow"])
             progress.scenes += int(batch["agent_mask"][:, 0].sum())  # real, not padding
             state, parts = trainer.train_step(state, batch)

@@ -1,0 +1,198 @@
+"""Training batches streamed from shards (``train.input=stream``): memory bounded by a few
+shards, not by the size of the split.
+
+An epoch's plan is computed from the shards' scenario counts alone (their records), so
+it is known before any array is read: the shards are visited in an order deterministic
+in (seed, epoch), ``buffer`` of them at a time, and the scenes of each window of
+``buffer`` shards are shuffled together (a shuffle buffer over shards). The plan is cut
+into batches of B scenes (the tail that fills no batch is dropped, as in memory). Batch i
+of an epoch is therefore the same scenes whether the epoch ran straight through or was
+resumed at i, and resuming reads only the shards from batch i on.
+
+A background thread reads the shards a batch needs (checksums verified), packs the
+batch and, with ``transfer``, puts it on the device, ``prefetch`` batches ahead of the
+step. A shard stays in memory while the remaining batches of its window need it: at
+most two windows, ``2 x buffer`` shards, at a time.
+
+Each process of a multi-host job streams a disjoint subset of the shards
+(``process_index::process_count``).
+
+Written here rather than taken from Grain: our shards are checksummed .npz files whose
+plan must be computable from their records, packing happens per batch with budgets, and
+the whole thing is one thread and a queue; Grain's record-level random access and its
+array_record dependency buy nothing for that.
+"""
+
+from __future__ import annotations
+
+import queue
+import threading
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from hgcrn_jax.config import GraphConfig
+from hgcrn_jax.errors import CorruptFileError
+from hgcrn_jax.pipeline import EdgeBudgets, pack
+from hgcrn_jax.shards import (
+    MANIFEST,
+    check_manifest,
+    read_manifest,
+    read_record,
+    read_shard,
+)
+
+
+@dataclass(frozen=True)
+class ShardSource:
+    """The shards of a split this process streams: names, scenario counts, checksums."""
+
+    split_dir: Path
+    cfg: GraphConfig
+    names: tuple[str, ...]
+    counts: tuple[int, ...]
+    checksums: tuple[str, ...]
+
+    @staticmethod
+    def open(
+        split_dir: Path,
+        cfg: GraphConfig,
+        graph_hash: str,
+        process_index: int = 0,
+        process_count: int = 1,
+    ) -> ShardSource:
+        split_dir = Path(split_dir)
+        manifest = read_manifest(split_dir)
+        check_manifest(manifest, cfg, graph_hash, str(split_dir / MANIFEST))
+        sums = manifest.get("checksums", {})
+        names = list(manifest["shards"])[process_index::process_count]
+        counts = []
+        for n in names:
+            rec = read_record(split_dir / n)
+            if rec is None or n not in sums:
+                raise CorruptFileError(split_dir / n, "shard without record or checksum")
+            counts.append(len(rec["scenario_ids"]))
+        return ShardSource(
+            split_dir, cfg, tuple(names), tuple(counts), tuple(sums[n] for n in names)
+        )
+
+    @property
+    def num_scenarios(self) -> int:
+        return int(sum(self.counts))
+
+    def read(self, i: int) -> dict[str, np.ndarray]:
+        return read_shard(self.split_dir / self.names[i], self.cfg, self.checksums[i])
+
+    def sample(self, limit: int) -> dict[str, np.ndarray]:
+        """The first shards (in name order) up to ``limit`` scenarios: what batch budgets
+        are fitted on."""
+        parts, n = [], 0
+        for i in range(len(self.names)):
+            if n >= limit:
+                break
+            parts.append(self.read(i))
+            n += self.counts[i]
+        return {k: np.concatenate([p[k] for p in parts])[:limit] for k in parts[0]}
+
+
+def epoch_plan(
+    counts: tuple[int, ...], seed: int, epoch: int, buffer: int, batch_size: int
+) -> np.ndarray:
+    """(batches, B, 2) (shard, row) pairs of one epoch (see the module docstring)."""
+    rng = np.random.default_rng([seed, epoch, 1])  # another stream than memory order's
+    order = rng.permutation(len(counts))
+    pairs = []
+    for w in range(0, len(order), max(1, buffer)):
+        window = np.concatenate(
+            [
+                np.stack([np.full(counts[s], s), np.arange(counts[s])], 1)
+                for s in order[w : w + buffer]
+            ]
+        )
+        pairs.append(window[rng.permutation(len(window))])
+    flat = np.concatenate(pairs) if pairs else np.zeros((0, 2), np.int64)
+    n = len(flat) // batch_size
+    return flat[: n * batch_size].reshape(n, batch_size, 2)
+
+
+def stream_batches(
+    source: ShardSource,
+    budgets: EdgeBudgets,
+    seed: int,
+    epoch: int,
+    start: int = 0,
+    buffer: int = 4,
+    prefetch: int = 2,
+    transfer: Callable | None = None,
+) -> Iterator[tuple[int, dict]]:
+    """(batch index, packed batch) of one epoch from batch ``start`` on, read ahead by a
+    background thread."""
+    plan = epoch_plan(source.counts, seed, epoch, buffer, budgets.batch_size)
+    # the last batch that needs each shard: it is dropped from memory after that one
+    last_use = {}
+    for i in range(start, len(plan)):
+        for s in np.unique(plan[i, :, 0]):
+            last_use[int(s)] = i
+    out: queue.Queue = queue.Queue(maxsize=max(1, prefetch))
+    stop = threading.Event()
+
+    def work() -> None:
+        cache: dict[int, dict[str, np.ndarray]] = {}
+        try:
+            for i in range(start, len(plan)):
+                if stop.is_set():
+                    return
+                pairs = plan[i]
+                for s in np.unique(pairs[:, 0]):
+                    if int(s) not in cache:
+                        cache[int(s)] = source.read(int(s))
+                rows = {
+                    k: np.stack([cache[int(s)][k][r] for s, r in pairs])
+                    for k in cache[int(pairs[0, 0])]
+                }
+                batch = pack(rows, budgets)
+                for s in [s for s in cache if last_use.get(s, -1) <= i]:
+                    del cache[s]
+                item = (i, transfer(batch) if transfer else batch)
+                while not stop.is_set():
+                    try:
+                        out.put(item, timeout=0.1)
+                        break
+                    except queue.Full:
+                        continue
+            out.put(None)
+        except BaseException as err:  # noqa: BLE001 - handed to the consumer, raised there
+            out.put(err)
+
+    thread = threading.Thread(target=work, name="input-pipeline", daemon=True)
+    thread.start()
+    try:
+        while True:
+            item = out.get()
+            if item is None:
+                return
+            if isinstance(item, BaseException):
+                raise item
+            yield item
+    finally:
+        stop.set()
+        thread.join(timeout=5)
+
+
+def peak_shards(
+    counts: tuple[int, ...], seed: int, epoch: int, buffer: int, batch_size: int
+) -> int:
+    """The most shards ``stream_batches`` holds at once in an epoch (for tests and docs)."""
+    plan = epoch_plan(counts, seed, epoch, buffer, batch_size)
+    last = {}
+    for i in range(len(plan)):
+        for s in np.unique(plan[i, :, 0]):
+            last[int(s)] = i
+    held, peak = set(), 0
+    for i in range(len(plan)):
+        held |= {int(s) for s in np.unique(plan[i, :, 0])}
+        peak = max(peak, len(held))
+        held = {s for s in held if last[s] > i}
+    return peak
