@@ -2,6 +2,7 @@
 
     python -m hgcrn_jax.eval --checkpoint runs/default --data data/processed/tiny/test
     python -m hgcrn_jax.eval --checkpoint runs/default --data ../shared/data/av2   # raw AV2
+    python -m hgcrn_jax.eval --data ../shared/data/av2   # the shipped standard model
 
 Prints minADE/minFDE/MR at K=1 and 6 and brier-minFDE@6 of the model and of the
 constant-velocity baseline on the same agents, for focal agents and for all scored
@@ -18,9 +19,10 @@ import argparse
 import sys
 from pathlib import Path
 
+from hgcrn_jax import pretrained
 from hgcrn_jax.checkpoints import quiet_checkpoint_logs
 from hgcrn_jax.errors import MissingFileError, UserError
-from hgcrn_jax.fsutil import check_output_file, write_json_atomic
+from hgcrn_jax.fsutil import check_output_file, ensure_dir, write_json_atomic
 from hgcrn_jax.inference import evaluate
 from hgcrn_jax.metrics import METRIC_COLUMNS, TRUST_COLUMNS
 
@@ -41,11 +43,19 @@ def table(res: dict) -> str:
 def main(argv: list[str] | None = None) -> int:
     quiet_checkpoint_logs()
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    who = ap.add_mutually_exclusive_group(required=True)
+    who = ap.add_mutually_exclusive_group()
     who.add_argument(
         "--checkpoint",
         type=Path,
         help="training run directory or model folder (its config.json is used)",
+    )
+    who.add_argument(
+        "--pretrained",
+        metavar="NAME",
+        default=None,
+        help="a model shipped with the package (the default when no --checkpoint or "
+        f"--ensemble is given: {pretrained.DEFAULT!r}); its metrics go to "
+        "runs/pretrained-NAME/ unless --out is given",
     )
     who.add_argument(
         "--ensemble",
@@ -83,7 +93,8 @@ def main(argv: list[str] | None = None) -> int:
         "--submission",
         type=Path,
         default=None,
-        help="write the AV2 challenge parquet (focal tracks) to this path",
+        help="write the challenge submission here: the AV2 parquet (focal tracks), or for a "
+        "name ending in .h5 the AV1 h5 file (the AGENT)",
     )
     ap.add_argument(
         "--all-scored",
@@ -103,6 +114,13 @@ def main(argv: list[str] | None = None) -> int:
         if args.split and not data.is_dir():
             raise MissingFileError(data, f"no split {args.split!r} below {args.data}")
         args.data = data
+        if not (args.checkpoint or args.ensemble):
+            name = args.pretrained or pretrained.DEFAULT
+            args.checkpoint = pretrained.path(name)
+            if args.out is None:
+                args.out = Path("runs") / f"pretrained-{name}" / f"eval_{args.data.name}.json"
+                ensure_dir(args.out.parent)
+            print(f"model: the shipped {name!r} model ({args.checkpoint})", file=sys.stderr)
         where = args.checkpoint or args.ensemble[0]
         if not where.is_dir():
             raise MissingFileError(where, "run directory does not exist")

@@ -139,7 +139,15 @@ class TrainData:
         t = self.cfg.train
         if self.source is None:
             return train_batches(self.arrays, budgets, t.seed, epoch, start)
-        return stream_batches(self.source, budgets, t.seed, epoch, start, t.shuffle_shards)
+        return stream_batches(
+            self.source, budgets, t.seed, epoch, start, t.shuffle_shards, transfer=_to_device
+        )
+
+
+def _to_device(batch: dict[str, np.ndarray]) -> dict:
+    """Put a batch on the device from the input thread, so the copy overlaps the step;
+    the overflow count stays on the host (the loop reads it without a device sync)."""
+    return {k: v if k == "overflow" else jax.device_put(v) for k, v in batch.items()}
 
 
 def init_state(cfg: Config, budgets: EdgeBudgets, batch: dict[str, np.ndarray]):
