@@ -16,15 +16,27 @@ from hgcrn_jax.export import main as export_main
 from hgcrn_jax.serving import load_artifact
 
 LOADER = """
+import importlib.abc
 import sys
+
+BANNED = ("hgcrn_jax.model", "hgcrn_jax.training", "hgcrn_jax.inference", "hgcrn_jax.runs",
+          "flax", "optax", "orbax")
+
+
+class Block(importlib.abc.MetaPathFinder):  # the model and training code cannot be imported
+    def find_spec(self, name, path, target=None):
+        if name.startswith(BANNED):
+            raise ImportError(f"blocked: {name}")
+        return None
+
+
+sys.meta_path.insert(0, Block())
 import numpy as np
 from hgcrn_jax.serving import load_artifact
 out = load_artifact(sys.argv[1]).forecast(sys.argv[2])
 np.savez(sys.argv[3], **{k + "/traj": v[0] for k, v in out.items()},
          **{k + "/prob": v[1] for k, v in out.items()})
-banned = ("hgcrn_jax.model", "hgcrn_jax.training", "hgcrn_jax.inference", "hgcrn_jax.runs",
-          "flax", "optax", "orbax")
-print(sorted(m for m in sys.modules if m.startswith(banned)))
+print(sorted(m for m in sys.modules if m.startswith(BANNED)))
 """
 
 

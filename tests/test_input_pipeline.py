@@ -67,6 +67,11 @@ def test_a_resumed_epoch_streams_the_same_batches(source):
         assert a.keys() == b.keys()
         for k in a:
             np.testing.assert_array_equal(a[k], b[k])
+    # the same batches without the background thread
+    inline = list(stream_batches(source, budgets, seed=3, epoch=1, buffer=2, background=False))
+    assert len(inline) == len(full)
+    for (i, a), (j, b) in zip(full, inline):
+        assert i == j and all(np.array_equal(a[k], b[k]) for k in a)
     # the batches hold the split's scenes: every scenario id comes from some shard
     ids = {str(x) for i in range(len(source.names)) for x in source.read(i)["scenario_id"]}
     assert source.num_scenarios == len(ids)
@@ -78,6 +83,14 @@ def test_processes_stream_disjoint_shards(tiny_processed):
     assert not set(parts[0].names) & set(parts[1].names)
     every = json.loads((split / "manifest.json").read_text())["shards"]
     assert sorted(parts[0].names + parts[1].names) == sorted(every)
+    # put together, the two processes' epochs cover the scenes one process covers
+    one = ShardSource.open(split, SMALL.graph, SMALL.graph_hash())
+
+    def seen(src):
+        ids = [src.read(i)["scenario_id"] for i in range(len(src.names))]
+        return {str(ids[s][r]) for s, r in epoch_plan(src.counts, 0, 0, 2, 1).reshape(-1, 2)}
+
+    assert seen(parts[0]) | seen(parts[1]) == seen(one)
 
 
 def test_a_damaged_shard_surfaces_in_the_consumer(tiny_processed, tmp_path):

@@ -126,42 +126,51 @@ def stream_batches(
     buffer: int = 4,
     prefetch: int = 2,
     transfer: Callable | None = None,
+    background: bool = True,
 ) -> Iterator[tuple[int, dict]]:
     """(batch index, packed batch) of one epoch from batch ``start`` on, read ahead by a
-    background thread."""
+    background thread (in the caller's thread with ``background=False``: the same
+    batches, for debugging)."""
     plan = epoch_plan(source.counts, seed, epoch, buffer, budgets.batch_size)
     # the last batch that needs each shard: it is dropped from memory after that one
     last_use = {}
     for i in range(start, len(plan)):
         for s in np.unique(plan[i, :, 0]):
             last_use[int(s)] = i
+
+    def produce() -> Iterator[tuple[int, dict]]:
+        cache: dict[int, dict[str, np.ndarray]] = {}
+        for i in range(start, len(plan)):
+            pairs = plan[i]
+            for s in np.unique(pairs[:, 0]):
+                if int(s) not in cache:
+                    cache[int(s)] = source.read(int(s))
+            rows = {
+                k: np.stack([cache[int(s)][k][r] for s, r in pairs])
+                for k in cache[int(pairs[0, 0])]
+            }
+            batch = pack(rows, budgets)
+            for s in [s for s in cache if last_use.get(s, -1) <= i]:
+                del cache[s]
+            yield i, transfer(batch) if transfer else batch
+
+    if not background:
+        yield from produce()
+        return
     out: queue.Queue = queue.Queue(maxsize=max(1, prefetch))
     stop = threading.Event()
 
     def work() -> None:
-        cache: dict[int, dict[str, np.ndarray]] = {}
         try:
-            for i in range(start, len(plan)):
-                if stop.is_set():
-                    return
-                pairs = plan[i]
-                for s in np.unique(pairs[:, 0]):
-                    if int(s) not in cache:
-                        cache[int(s)] = source.read(int(s))
-                rows = {
-                    k: np.stack([cache[int(s)][k][r] for s, r in pairs])
-                    for k in cache[int(pairs[0, 0])]
-                }
-                batch = pack(rows, budgets)
-                for s in [s for s in cache if last_use.get(s, -1) <= i]:
-                    del cache[s]
-                item = (i, transfer(batch) if transfer else batch)
+            for item in produce():
                 while not stop.is_set():
                     try:
                         out.put(item, timeout=0.1)
                         break
                     except queue.Full:
                         continue
+                if stop.is_set():
+                    return
             out.put(None)
         except BaseException as err:  # noqa: BLE001 - handed to the consumer, raised there
             out.put(err)
