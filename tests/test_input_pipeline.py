@@ -121,3 +121,52 @@ def test_training_streams_and_resumes_to_the_same_parameters(tiny_processed, tmp
     assert a.checkpoint["step"] == b.checkpoint["step"]
     for x, y in zip(jax.tree.leaves(a.params), jax.tree.leaves(b.params)):
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-5, atol=1e-6)
+
+
+RSS = """
+import resource, sys
+from pathlib import Path
+from hgcrn_jax.config import override, preset
+from hgcrn_jax.input_pipeline import ShardSource, stream_batches
+from hgcrn_jax.pipeline import fit_edge_budgets
+cfg = override(preset("tiny"), ["train.batch_size=4"])
+src = ShardSource.open(Path(sys.argv[1]), cfg.graph, cfg.graph_hash())
+budgets = fit_edge_budgets(src.sample(16), 4)
+n = sum(1 for _ in stream_batches(src, budgets, 0, 0, buffer=2))
+print(n, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
+"""
+
+
+def _copies(split, out, times: int):
+    """``split`` repeated ``times`` over (links to its shards, records and checksums)."""
+    m = json.loads((split / "manifest.json").read_text())
+    out.mkdir()
+    names, sums = [], {}
+    for k in range(times):
+        for j, name in enumerate(m["shards"]):
+            new = f"shard_{k * len(m['shards']) + j:05d}.npz"
+            (out / new).symlink_to((split / name).resolve())
+            shutil.copy(split / name.replace(".npz", ".json"), out / new.replace(".npz", ".json"))
+            names.append(new)
+            sums[new] = m["checksums"][name]
+    (out / "manifest.json").write_text(json.dumps({**m, "shards": names, "checksums": sums}))
+    return out
+
+
+def test_peak_memory_does_not_grow_with_the_split(tiny_processed, tmp_path):
+    import subprocess
+    import sys
+
+    split = tiny_processed / "train"
+    got = {}
+    for times in (1, 100):
+        d = _copies(split, tmp_path / f"x{times}", times)
+        out = subprocess.run(
+            [sys.executable, "-c", RSS, str(d)], capture_output=True, text=True, check=True
+        ).stdout.split()
+        got[times] = (int(out[0]), int(out[1]) / 1024)  # batches, peak RSS in MB
+    # what loading the larger split whole would take: its arrays, uncompressed
+    one = sum(v.nbytes for p in split.glob("*.npz") for v in np.load(p).values())
+    data_mb = 100 * one / 1e6
+    assert got[100][0] >= 100 * got[1][0] - 100  # the whole larger split was streamed
+    assert got[100][1] - got[1][1] < 0.1 * data_mb, (got, data_mb)
