@@ -82,9 +82,12 @@ lint: $(STAMP)
 bench-preprocess: $(DATA)/test/manifest.json | $(STAMP)
 	$(BIN)/python -m experiments.bench_preprocess --data $(DATA)
 
-bench: bench-preprocess
+bench: bench-preprocess $(PROC)/tiny/test/manifest.json
 	$(BIN)/python -m experiments.bench_model
 	$(BIN)/python -m experiments.profile_step
+	$(BIN)/python -m experiments.bench_input --data $(PROC)/tiny
+	$(BIN)/python -m experiments.bench_export
+	$(BIN)/python -m experiments.bench_av1_map
 
 clean:
 	rm -rf $(PROC) runs bench_results
