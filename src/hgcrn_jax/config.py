@@ -179,6 +179,9 @@ class TrainConfig:
     input: str = "memory"
     shuffle_shards: int = 4  # stream: shards whose scenes are shuffled together
     budget_scenes: int = 2048  # stream: scenes the batch budgets are fitted on
+    # data-parallel devices (jax.sharding mesh axis "data"); 0: all local devices. The
+    # batch is split evenly: batch_size scenes per step in all
+    devices: int = 0
 
     def __post_init__(self) -> None:
         _check_choices("train", self)

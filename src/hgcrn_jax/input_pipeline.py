@@ -35,7 +35,7 @@ import numpy as np
 
 from hgcrn_jax.config import GraphConfig
 from hgcrn_jax.errors import CorruptFileError
-from hgcrn_jax.pipeline import EdgeBudgets, pack
+from hgcrn_jax.pipeline import EdgeBudgets, pack_batch
 from hgcrn_jax.shards import (
     MANIFEST,
     check_manifest,
@@ -131,7 +131,7 @@ def stream_batches(
     """(batch index, packed batch) of one epoch from batch ``start`` on, read ahead by a
     background thread (in the caller's thread with ``background=False``: the same
     batches, for debugging)."""
-    plan = epoch_plan(source.counts, seed, epoch, buffer, budgets.batch_size)
+    plan = epoch_plan(source.counts, seed, epoch, buffer, budgets.global_batch)
     # the last batch that needs each shard: it is dropped from memory after that one
     last_use = {}
     for i in range(start, len(plan)):
@@ -149,7 +149,7 @@ def stream_batches(
                 k: np.stack([cache[int(s)][k][r] for s, r in pairs])
                 for k in cache[int(pairs[0, 0])]
             }
-            batch = pack(rows, budgets)
+            batch = pack_batch(rows, budgets)
             for s in [s for s in cache if last_use.get(s, -1) <= i]:
                 del cache[s]
             yield i, transfer(batch) if transfer else batch

@@ -66,10 +66,36 @@ def loss_fn(
     total = cfg.lambda_goal * l_goal + cfg.lambda_reg * l_reg + cfg.lambda_score * l_score
     parts = {"loss": total, "goal": l_goal, "reg": l_reg, "score": l_score, "agents": n}
     if cfg.lambda_road:
-        l_road = road_loss(traj, batch, w, k_star, lane_radius)
+        l_road, judged = road_loss_and_count(traj, batch, w, k_star, lane_radius)
         total = total + cfg.lambda_road * l_road
-        parts = {**parts, "loss": total, "road": l_road}
+        parts = {**parts, "loss": total, "road": l_road, "road_count": judged}
     return total, parts
+
+
+def across_devices(
+    totals: jax.Array, parts: dict[str, jax.Array], cfg: TrainConfig
+) -> tuple[jax.Array, dict[str, jax.Array]]:
+    """The devices' losses (D,) -> the loss of the global batch, as one device would
+    compute it on all the scenes: every term is a mean over its own count (agents; the
+    judged modes for the road term), so the devices' terms are averaged weighted by those
+    counts. A loss of one's own without the built-in terms is weighted by its agents."""
+    n = parts["agents"]
+
+    def mean(x, w):
+        return (x * w).sum() / jnp.maximum(w.sum(), 1.0)
+
+    counts = ("agents", "road_count")
+    out = {k: mean(v, n) for k, v in parts.items() if k not in (*counts, "loss")}
+    if "road" in parts:
+        out["road"] = mean(parts["road"], parts["road_count"])
+    if cfg.loss == "hgcrn":
+        total = cfg.lambda_goal * out["goal"] + cfg.lambda_reg * out["reg"]
+        total = total + cfg.lambda_score * out["score"]
+        if "road" in out:
+            total = total + cfg.lambda_road * out["road"]
+    else:
+        total = mean(totals, n)
+    return total, {**out, "loss": total, "agents": n.sum()}
 
 
 ROAD_MARGIN = 3.0  # metres from the nearest reachable lane node before a goal is "off"
@@ -83,12 +109,23 @@ def road_loss(
     k_star: jax.Array,
     lane_radius: float,
 ) -> jax.Array:
+    """The on-road term (see ``road_loss_and_count``)."""
+    return road_loss_and_count(traj, batch, w, k_star, lane_radius)[0]
+
+
+def road_loss_and_count(
+    traj: jax.Array,
+    batch: dict[str, jax.Array],
+    w: jax.Array,
+    k_star: jax.Array,
+    lane_radius: float,
+) -> tuple[jax.Array, jax.Array]:
     """How far (beyond ``ROAD_MARGIN``) the goals of the modes that winner-takes-all does
     not train (every mode but k*) of moving road users lie from the nearest lane node
     the agent can reach (its E1 set at the last snapshot, the paper's depth-limited
     search), averaged over those modes. The mode k* is left to the regression loss (its
     target may lie beyond the reachable lanes), and so is a goal beyond the lane crop
-    radius, where no lane is known."""
+    radius, where no lane is known. Returns (the mean, the number of modes judged)."""
     B, A, K = traj.shape[:3]
     src, tgt, mask = batch["e1"][-1, 0], batch["e1"][-1, 1], batch["e1_mask"][-1]  # (E,)
     goals = traj[..., -1, :].reshape(B * A, K, 2)
@@ -109,4 +146,4 @@ def road_loss(
     inside = jnp.linalg.norm(traj[..., -1, :], axis=-1) < lane_radius - ROAD_MARGIN
     judged = inside & (jax.nn.one_hot(k_star, K) == 0) & sel[..., None]  # (B, A, K)
     jw = judged.astype(traj.dtype)
-    return (off * jw).sum() / jnp.maximum(jw.sum(), 1.0)
+    return (off * jw).sum() / jnp.maximum(jw.sum(), 1.0), jw.sum()

@@ -34,7 +34,8 @@ ROUND = 128
 class EdgeBudgets:
     """Rows per batch: edges for each relation (per snapshot for e1/e3, per relation for
     map) and lane nodes (``lanes``; 0, as in runs made before lanes were packed, means
-    B x the per-scenario budget)."""
+    B x the per-scenario budget). With data parallelism (``devices`` > 1) these are one
+    device's: a training batch is ``devices`` packs of ``batch_size`` scenes each."""
 
     batch_size: int
     e0: int
@@ -42,6 +43,12 @@ class EdgeBudgets:
     e3: int
     map_edges: int
     lanes: int = 0
+    devices: int = 1
+
+    @property
+    def global_batch(self) -> int:
+        """Scenes per training step, over all devices."""
+        return self.batch_size * self.devices
 
 
 def _round(x: float) -> int:
@@ -163,6 +170,19 @@ def pack(rows: dict[str, np.ndarray], budgets: EdgeBudgets) -> dict[str, np.ndar
     return out
 
 
+def pack_batch(rows: dict[str, np.ndarray], budgets: EdgeBudgets) -> dict[str, np.ndarray]:
+    """``global_batch`` scenes -> a training batch: one pack, or with several devices one
+    pack of ``batch_size`` scenes per device stacked on a leading device axis (D, ...),
+    each with its own node indices, so a device's share needs nothing of the others'."""
+    if budgets.devices == 1:
+        return pack(rows, budgets)
+    b = budgets.batch_size
+    parts = [
+        pack(take(rows, np.arange(d * b, (d + 1) * b)), budgets) for d in range(budgets.devices)
+    ]
+    return {k: np.stack([p[k] for p in parts]) for k in parts[0]}
+
+
 def take(data: dict[str, np.ndarray], idx: np.ndarray) -> dict[str, np.ndarray]:
     return {k: v[idx] for k, v in data.items()}
 
@@ -188,10 +208,10 @@ def train_batches(
     data: dict[str, np.ndarray], budgets: EdgeBudgets, seed: int, epoch: int, start: int = 0
 ) -> Iterator[tuple[int, dict[str, np.ndarray]]]:
     """(batch index, packed batch) of one epoch from batch ``start`` on (drops the tail)."""
-    B = budgets.batch_size
+    B = budgets.global_batch
     order = epoch_order(len(data["agent_mask"]), seed, epoch)
     for i in range(start, len(order) // B):
-        yield i, pack(take(data, order[i * B : (i + 1) * B]), budgets)
+        yield i, pack_batch(take(data, order[i * B : (i + 1) * B]), budgets)
 
 
 BUDGET_FIELDS = ("lanes", *EDGE_FIELDS)

@@ -14,7 +14,7 @@ from __future__ import annotations
 import json
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -23,6 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 import orbax.checkpoint as ocp
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from tqdm import tqdm
 
 from hgcrn_jax import schema
@@ -38,6 +39,7 @@ from hgcrn_jax.evaluation import (
 )
 from hgcrn_jax.fsutil import write_json_atomic
 from hgcrn_jax.input_pipeline import ShardSource, stream_batches
+from hgcrn_jax.losses import across_devices
 from hgcrn_jax.metric_writers import MetricWriter, create_writer
 from hgcrn_jax.model import registry
 from hgcrn_jax.model.hgcrn import HGCRN
@@ -55,10 +57,14 @@ class NonFiniteLossError(RuntimeError):
 
 @dataclass
 class Trainer:
-    """The compiled functions and optimizer of one configuration."""
+    """The compiled functions and optimizer of one configuration. With ``devices`` > 1
+    the train step is data-parallel: batches carry a leading device axis (one pack per
+    device, ``pipeline.pack_batch``) sharded over a ``data`` mesh axis, the state is
+    replicated, and XLA inserts the gradient all-reduce; still one jitted step."""
 
     cfg: Config
     total_steps: int
+    devices: int = 1
 
     def __post_init__(self) -> None:
         t = self.cfg.train
@@ -76,7 +82,18 @@ class Trainer:
         self.tx = optax.chain(
             optax.clip_by_global_norm(t.grad_clip), optax.adamw(sched, weight_decay=t.weight_decay)
         )
-        self.train_step = jax.jit(self._train_step, donate_argnums=(0,))
+        if self.devices == 1:
+            self.train_step = jax.jit(self._train_step, donate_argnums=(0,))
+        else:
+            mesh = Mesh(np.asarray(jax.devices()[: self.devices]), ("data",))
+            self.replicated = NamedSharding(mesh, PartitionSpec())
+            self.sharded = NamedSharding(mesh, PartitionSpec("data"))
+            self.train_step = jax.jit(
+                self._parallel_step,
+                in_shardings=(self.replicated, self.sharded),
+                out_shardings=(self.replicated, self.replicated),
+                donate_argnums=(0,),
+            )
         self._apply = jax.jit(self.model.apply)
 
     def predict(self, params, batch: dict[str, np.ndarray]):
@@ -84,13 +101,25 @@ class Trainer:
         return self._apply(params, schema.model_inputs(batch))
 
     def init(self, batch: dict[str, np.ndarray]) -> dict[str, Any]:
+        """A fresh state from one device's packed batch (replicated over the devices)."""
         key = jax.random.key(self.cfg.train.seed)
         params = jax.jit(self.model.init)(key, schema.model_inputs(batch))
-        return {
+        state = {
             "params": params,
             "opt_state": self.tx.init(params),
             "step": jnp.zeros((), jnp.int32),
         }
+        return self.place(state)
+
+    def put(self, batch: dict[str, np.ndarray]) -> dict:
+        """A packed batch on the devices the step reads it from; the overflow count stays
+        on the host (the loop reads it without a device sync)."""
+        where = self.sharded if self.devices > 1 else None
+        return {k: v if k == "overflow" else jax.device_put(v, where) for k, v in batch.items()}
+
+    def place(self, state):
+        """The state where the train step wants it: replicated over the devices."""
+        return state if self.devices == 1 else jax.device_put(state, self.replicated)
 
     def _train_step(self, state, batch):
         inputs = schema.model_inputs(batch)
@@ -98,6 +127,26 @@ class Trainer:
         def f(p):
             traj, scores = self.model.apply(p, inputs)
             return self.loss(traj, scores, batch, self.cfg.train, self.cfg.graph.lane_radius)
+
+        (_, parts), grads = jax.value_and_grad(f, has_aux=True)(state["params"])
+        updates, opt_state = self.tx.update(grads, state["opt_state"], state["params"])
+        params = optax.apply_updates(state["params"], updates)
+        parts = {**parts, "grad_norm": optax.tree.norm(grads)}
+        return {"params": params, "opt_state": opt_state, "step": state["step"] + 1}, parts
+
+    def _parallel_step(self, state, batch):
+        """The step over (D, ...) batches: each device's pack through the model and the
+        loss (vmapped: XLA partitions it over the mesh), combined into the loss of the
+        global batch (``losses.across_devices``)."""
+        inputs = schema.model_inputs(batch)
+        t, radius = self.cfg.train, self.cfg.graph.lane_radius
+
+        def f(p):
+            traj, scores = jax.vmap(self.model.apply, in_axes=(None, 0))(p, inputs)
+            totals, parts = jax.vmap(lambda a, b, c: self.loss(a, b, c, t, radius))(
+                traj, scores, batch
+            )
+            return across_devices(totals, parts, t)
 
         (_, parts), grads = jax.value_and_grad(f, has_aux=True)(state["params"])
         updates, opt_state = self.tx.update(grads, state["opt_state"], state["params"])
@@ -135,19 +184,29 @@ class TrainData:
         rows = self.source.sample(self.cfg.train.batch_size) if self.source else self.arrays
         return take(rows, np.arange(self.cfg.train.batch_size))
 
-    def batches(self, budgets: EdgeBudgets, epoch: int, start: int):
+    def batches(self, budgets: EdgeBudgets, epoch: int, start: int, transfer=None):
+        """``transfer``: what the stream's read-ahead thread does with a packed batch
+        (``Trainer.put``: onto the devices, overlapping the step)."""
         t = self.cfg.train
         if self.source is None:
             return train_batches(self.arrays, budgets, t.seed, epoch, start)
         return stream_batches(
-            self.source, budgets, t.seed, epoch, start, t.shuffle_shards, transfer=_to_device
+            self.source, budgets, t.seed, epoch, start, t.shuffle_shards, transfer=transfer
         )
 
 
-def _to_device(batch: dict[str, np.ndarray]) -> dict:
-    """Put a batch on the device from the input thread, so the copy overlaps the step;
-    the overflow count stays on the host (the loop reads it without a device sync)."""
-    return {k: v if k == "overflow" else jax.device_put(v) for k, v in batch.items()}
+def num_devices(cfg: Config) -> int:
+    """The data-parallel device count of ``cfg`` (``train.devices``; 0: all local ones),
+    refused unless it divides the batch."""
+    have = jax.local_device_count()
+    d = cfg.train.devices or have
+    if d > have:
+        raise InputError("train.devices", f"{d} devices asked for, {have} present")
+    if cfg.train.batch_size % d:
+        raise InputError(
+            "train.batch_size", f"{cfg.train.batch_size} scenes do not split over {d} devices"
+        )
+    return d
 
 
 def init_state(cfg: Config, budgets: EdgeBudgets, batch: dict[str, np.ndarray]):
@@ -268,9 +327,22 @@ def train(
     total = per_epoch * t.epochs
     if t.max_steps:
         total = min(total, t.max_steps)
-    budgets = prepare_run(run, cfg, lambda: fit_edge_budgets(tr.fit_sample(), t.batch_size))
-    trainer = Trainer(cfg, total)
-    state = trainer.init(pack(tr.first_rows(), budgets))
+    devices = num_devices(cfg)
+    budgets = prepare_run(
+        run,
+        cfg,
+        lambda: replace(
+            fit_edge_budgets(tr.fit_sample(), t.batch_size // devices), devices=devices
+        ),
+    )
+    if budgets.devices != devices:
+        raise InputError(
+            run / "edge_budgets.json",
+            f"the run was started on {budgets.devices} devices, this job has {devices}; "
+            f"use --set train.devices={budgets.devices}",
+        )
+    trainer = Trainer(cfg, total, devices)
+    state = trainer.init(pack(take(tr.first_rows(), np.arange(budgets.batch_size)), budgets))
     latest, best = checkpoint_managers(run)
     writer = create_writer(run)
     try:
@@ -302,6 +374,7 @@ def _loop(cfg, trainer, state, tr, val, budgets, run, managers, writer, total, l
     meta["seconds"] = 0.0  # training time of the state, summed over resumed invocations
     if latest.latest_step() is not None:
         state, saved = restore(latest, jax.tree.map(ocp.utils.to_shape_dtype_struct, state))
+        state = trainer.place(state)
         meta = {**meta, **saved}
         best_meta = read_meta(best)  # the score best/ really holds, whatever latest says
         meta["best"] = best_meta.get("best") if best_meta else None
@@ -325,9 +398,9 @@ def _loop(cfg, trainer, state, tr, val, budgets, run, managers, writer, total, l
         pending: list[tuple[int, int, int, Any]] = []
 
         progress.start = time.perf_counter()  # the rates leave validation time out
-        for i, batch in tr.batches(budgets, epoch, start):
-            meta["dropped"] += int(batch["overflow"])
-            progress.scenes += int(batch["agent_mask"][:, 0].sum())  # real, not padding
+        for i, batch in tr.batches(budgets, epoch, start, transfer=trainer.put):
+            meta["dropped"] += int(np.sum(batch["overflow"]))
+            progress.scenes += int(batch["agent_mask"][..., 0].sum())  # real, not padding
             state, parts = trainer.train_step(state, batch)
             step += 1
             pending.append((step, epoch, i, parts["loss"]))

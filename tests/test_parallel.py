@@ -1,0 +1,110 @@
+"""Data parallelism over a ``data`` mesh axis, on 2 CPU devices in a subprocess
+(``--xla_force_host_platform_device_count=2``): the same global batch gives the same
+loss and parameters as on one device."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+
+SCRIPT = """
+import json, sys
+from dataclasses import replace
+from pathlib import Path
+import jax, numpy as np
+from hgcrn_jax.config import override, preset
+from hgcrn_jax.pipeline import full_budgets, pack, take, train_batches
+from hgcrn_jax.shards import load_split
+from hgcrn_jax.training import Trainer
+
+assert jax.local_device_count() == 2
+cfg = override(preset("tiny"), ["model.hidden=16", "model.num_gcm_layers=1",
+                                "train.batch_size=4", "train.warmup_steps=2"])
+data = load_split(Path(sys.argv[1]), cfg.graph, cfg.graph_hash())
+one, two = full_budgets(data, 4), replace(full_budgets(data, 2), devices=2)
+t1, t2 = Trainer(cfg, 100, 1), Trainer(cfg, 100, 2)
+s1 = t1.init(pack(take(data, np.arange(4)), one))
+s2 = t2.init(pack(take(data, np.arange(2)), two))
+same_init = max(float(np.abs(np.asarray(a) - np.asarray(b)).max())
+                for a, b in zip(jax.tree.leaves(s1["params"]), jax.tree.leaves(s2["params"])))
+# each of 20 steps from the same parameters on both (a free-running pair drifts apart
+# once float rounding flips a discrete choice, the best mode k*, somewhere)
+losses, diffs, steps, epoch = [], [], 0, 0
+while steps < 20:
+    pairs = zip(train_batches(data, one, 0, epoch), train_batches(data, two, 0, epoch))
+    for (_, b1), (_, b2) in pairs:
+        host = jax.tree.map(np.asarray, s1)
+        s1, p1 = t1.train_step(jax.device_put(host), b1)
+        s2, p2 = t2.train_step(t2.place(host), t2.put(b2))
+        losses.append([float(p1["loss"]), float(p2["loss"])])
+        pa, pb = jax.tree.leaves(s1["params"]), jax.tree.leaves(s2["params"])
+        diffs.append(max(float(np.abs(np.asarray(a) - np.asarray(b)).max())
+                         for a, b in zip(pa, pb)))
+        steps += 1
+        if steps == 20:
+            break
+    epoch += 1
+leaf = jax.tree.leaves(s2["params"])[0]
+print(json.dumps({"same_init": same_init, "losses": losses, "param_diff": max(diffs),
+                  "replicated": leaf.sharding.is_fully_replicated,
+                  "devices": len(leaf.sharding.device_set)}))
+"""
+
+
+def test_two_devices_train_like_one_on_the_same_global_batches(tiny_processed):
+    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
+    out = subprocess.run(
+        [sys.executable, "-c", SCRIPT, str(tiny_processed / "train")],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=600,
+    )
+    assert out.returncode == 0, out.stderr[-3000:]
+    res = json.loads(out.stdout.strip().splitlines()[-1])
+    assert res["same_init"] == 0.0
+    assert res["replicated"] and res["devices"] == 2  # parameters on both, in full
+    losses = np.array(res["losses"])  # (20, 2): one device, two devices
+    np.testing.assert_allclose(losses[:, 1], losses[:, 0], rtol=1e-5)
+    # the updated parameters after every step: within 5% of one step of the learning rate
+    # (2e-3), which Adam's normalised early updates amplify gradient rounding towards
+    assert res["param_diff"] < 1e-4
+
+
+TRAIN = """
+import sys
+from pathlib import Path
+from hgcrn_jax.config import override, preset
+from hgcrn_jax.runs import load_trained
+from hgcrn_jax.training import init_state, train
+
+cfg = override(preset("tiny"), ["model.hidden=16", "model.num_gcm_layers=1",
+                                "train.batch_size=4", "train.warmup_steps=2", "train.epochs=3",
+                                "train.max_steps=4", "train.checkpoint_every=2",
+                                "train.input=" + sys.argv[3]])
+data, run = Path(sys.argv[1]), Path(sys.argv[2])
+assert train(cfg, data, run, log=print, stop_after=3)["step"] == 3
+train(cfg, data, run, log=print)  # resumed on both devices
+print("step", load_trained(run, init_state).checkpoint["step"])
+"""
+
+
+def test_a_two_device_run_trains_checkpoints_and_resumes(tiny_processed, tmp_path):
+    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
+    for mode in ("stream",):  # the memory input's batches are the first test's
+        run = tmp_path / mode
+        out = subprocess.run(
+            [sys.executable, "-c", TRAIN, str(tiny_processed), str(run), mode],
+            capture_output=True,
+            text=True,
+            env=env,
+            timeout=600,
+        )
+        assert out.returncode == 0, out.stderr[-3000:]
+        assert "resumed from step 3" in out.stdout
+        assert json.loads((run / "edge_budgets.json").read_text())["devices"] == 2
+        assert out.stdout.strip().splitlines()[-1].startswith("step ")
