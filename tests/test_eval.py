@@ -318,6 +318,7 @@ def test_a_packaged_model_loads_and_forecasts_like_its_run(trained_run, av2_samp
     out = tmp_path / "model"
     assert package_main(["--run", str(trained_run), "--out", str(out)]) == 0
     assert sorted(p.name for p in out.iterdir()) == [
+        "buckets.json",
         "calibration.json",
         "config.json",
         "edge_budgets.json",

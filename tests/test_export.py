@@ -48,10 +48,12 @@ def test_the_artifact_forecasts_like_the_live_model_without_model_code(
     art = tmp_path / "model.hgcrn"
     assert export_main(["--checkpoint", str(trained_run), "--out", str(art)]) == 0
     with zipfile.ZipFile(art) as z:
-        assert sorted(z.namelist()) == sorted(
-            ["artifact.json", "config.json", "forecast.stablehlo", "params.npz"]
-        )
         info = json.loads(z.read("artifact.json"))
+        programs = [f"forecast_{i}.stablehlo" for i in range(len(info["buckets"]))]
+        assert sorted(z.namelist()) == sorted(
+            ["artifact.json", "config.json", "params.npz", *programs]
+        )
+    assert 2 <= len(info["buckets"]) <= 4  # the run's padding buckets, one program each
     assert info["platforms"] == ["cpu", "cuda"] and info["checkpoint"]["kind"] == "best"
     got = tmp_path / "got.npz"
     proc = subprocess.run(

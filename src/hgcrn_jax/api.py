@@ -18,7 +18,7 @@ from hgcrn_jax.config import Config
 from hgcrn_jax.evaluation import softmax
 from hgcrn_jax.graph.build import build_graph
 from hgcrn_jax.io.formats import read_any
-from hgcrn_jax.pipeline import full_budgets, pack
+from hgcrn_jax.pipeline import full_budgets, pack, pick_bucket
 from hgcrn_jax.submission import to_city
 
 
@@ -28,13 +28,14 @@ class Forecaster:
     predict: object  # the jitted apply
     params: object
     temperature: float = 1.0  # softmax temperature fitted on validation
+    buckets: tuple = ()  # batch-1 padding budgets: the smallest that holds a scene is used
 
     @staticmethod
     def from_run(run: str | Path) -> Forecaster:
         from hgcrn_jax.inference import load_model
 
         m = load_model(Path(run))
-        return Forecaster(m.cfg, m.predict, m.params, m.temperature)
+        return Forecaster(m.cfg, m.predict, m.params, m.temperature, m.buckets)
 
     @staticmethod
     def pretrained(name: str = "standard") -> Forecaster:
@@ -51,7 +52,8 @@ class Forecaster:
         (SchemaMismatchError), as the CLI refuses such shards."""
         schema.check(arrays, self.cfg.graph, source)
         rows = {k: v[None] for k, v in arrays.items()}
-        batch = pack(rows, full_budgets(rows, 1))
+        budgets = pick_bucket(rows, self.buckets) if self.buckets else full_budgets(rows, 1)
+        batch = pack(rows, budgets)
         traj, scores = self.predict(self.params, batch)
         return np.asarray(traj)[0], softmax(np.asarray(scores, np.float64) / self.temperature)[0]
 

@@ -10,11 +10,13 @@ program), so one artifact holds the program once and the weights once. It is low
 CPU and CUDA (``--platforms``), so the same file serves on either.
 
 Artifact (zip, ``ARTIFACT_VERSION``):
-    forecast.stablehlo   jax.export serialisation of (flat params, model inputs) ->
-                         (trajectories (1, A, K, F, 2), scores (1, A, K))
+    forecast_<i>.stablehlo  jax.export serialisation of (flat params, model inputs) ->
+                         (trajectories (1, A, K, F, 2), scores (1, A, K)), one program per
+                         padding bucket of the run (``pipeline.fit_buckets``; the full
+                         per-scenario budgets for a run without buckets)
     params.npz           the parameters, {"a/b/c": array}, pickle-free
     config.json          the run's full Config (the graph settings rebuild its arrays)
-    artifact.json        version, temperature, platforms, jax version, where it came from
+    artifact.json        version, temperature, platforms, jax version, buckets, origin
 """
 
 from __future__ import annotations
@@ -29,13 +31,22 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from hgcrn_jax import schema
 from hgcrn_jax.checkpoints import quiet_checkpoint_logs
 from hgcrn_jax.errors import MissingFileError, UserError
 from hgcrn_jax.fsutil import check_output_file, write_bytes_atomic
+from hgcrn_jax.pipeline import EdgeBudgets, full_budgets
 from hgcrn_jax.runs import flatten
-from hgcrn_jax.serving import ARTIFACT_VERSION, FILES, single_scene_inputs
+from hgcrn_jax.serving import ARTIFACT_VERSION, FILES, PROGRAM, single_scene_inputs
 
 PLATFORMS = ("cpu", "cuda")
+
+
+def full_budgets_of(cfg) -> EdgeBudgets:
+    """The per-scenario budgets of the graph settings ``cfg`` (batch 1)."""
+    shapes = schema.shapes(cfg)
+    rows = {k: np.zeros((1, *shapes[k][0]), bool) for k in shapes if k.endswith("_mask")}
+    return full_budgets(rows, 1)
 
 
 def export(run: Path, out: Path, platforms: tuple[str, ...] = PLATFORMS) -> dict:
@@ -57,9 +68,12 @@ def export(run: Path, out: Path, platforms: tuple[str, ...] = PLATFORMS) -> dict
         params = jax.tree.unflatten(treedef, [flat_params[k] for k in names])
         return module.apply(params, inputs)
 
-    inputs = single_scene_inputs(m.cfg.graph)
-    spec = jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype), (flat, inputs))
-    exported = jax.export.export(jax.jit(forecast), platforms=platforms)(*spec)
+    buckets = m.buckets or (full_budgets_of(m.cfg.graph),)
+    programs = []
+    for b in buckets:  # one program per padding bucket: at most 4 shapes
+        inputs = single_scene_inputs(m.cfg.graph, b)
+        spec = jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype), (flat, inputs))
+        programs.append(jax.export.export(jax.jit(forecast), platforms=platforms)(*spec))
     info = {
         "version": ARTIFACT_VERSION,
         "temperature": m.temperature,
@@ -68,12 +82,14 @@ def export(run: Path, out: Path, platforms: tuple[str, ...] = PLATFORMS) -> dict
         "from_run": Path(run).name,
         "checkpoint": {k: m.checkpoint[k] for k in ("kind", "step")},
         "parameters": int(sum(v.size for v in flat.values())),
+        "buckets": [b.__dict__ for b in buckets],
     }
     params = io.BytesIO()
     np.savez(params, **flat)
     buf = io.BytesIO()
     with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED) as z:
-        z.writestr(FILES["function"], bytes(exported.serialize()))
+        for i, exported in enumerate(programs):
+            z.writestr(PROGRAM.format(i), bytes(exported.serialize()))
         z.writestr(FILES["params"], params.getvalue())
         z.writestr(FILES["config"], json.dumps(m.cfg.to_dict(), indent=1))
         z.writestr(FILES["info"], json.dumps(info, indent=1))

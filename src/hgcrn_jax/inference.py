@@ -19,7 +19,7 @@ from hgcrn_jax.fsutil import check_output_file, ensure_dir
 from hgcrn_jax.io.formats import read_any
 from hgcrn_jax.metrics import per_agent
 from hgcrn_jax.pipeline import EdgeBudgets
-from hgcrn_jax.runs import load_trained
+from hgcrn_jax.runs import load_trained, read_buckets
 from hgcrn_jax.submission import (
     submission_table,
     to_city,
@@ -39,6 +39,7 @@ class Model:
     predict: Any  # (params, packed batch) -> (trajectories, scores)
     temperature: float
     checkpoint: dict  # kind (best | latest | packaged), step and metadata of what was loaded
+    buckets: tuple = ()  # batch-1 padding budgets (pipeline.fit_buckets); () for none
 
     def describe(self) -> str:
         c = self.checkpoint
@@ -60,6 +61,7 @@ def load_model(run: Path) -> Model:
         trainer.predict,
         loaded.temperature,
         loaded.checkpoint,
+        read_buckets(Path(run)),
     )
 
 

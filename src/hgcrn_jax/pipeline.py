@@ -227,6 +227,44 @@ def scene_sizes(data: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     return {k: v.astype(np.int64) for k, v in out.items()}
 
 
+BUCKET_QUANTILES = (50.0, 80.0, 95.0)  # of the scenes' sizes; the last bucket holds any
+BUCKET_ROUND = 32
+
+
+def fit_buckets(
+    data: dict[str, np.ndarray], quantiles: tuple[float, ...] = BUCKET_QUANTILES
+) -> tuple[EdgeBudgets, ...]:
+    """Batch-1 padding budgets in a few sizes, so a small scene does not pay for the
+    largest: for each quantile of the split's scene sizes one set of budgets (every
+    budget at that quantile, rounded up to BUCKET_ROUND), then the full per-scenario
+    budgets, which hold any scene. At most ``len(quantiles) + 1`` shapes to compile."""
+    sizes = scene_sizes(data)
+    full = full_budgets(data, 1)
+    out = []
+    for q in quantiles:
+        want = {}
+        for f in BUDGET_FIELDS:
+            need = np.percentile(sizes[f].max(1), q) if len(sizes[f]) else 0.0
+            step = BUCKET_ROUND
+            want[f] = min(getattr(full, f), int(np.ceil(max(need, 1.0) / step) * step))
+        b = EdgeBudgets(1, **want)
+        if not out or b != out[-1]:
+            out.append(b)
+    if full not in out:
+        out.append(full)
+    return tuple(out)
+
+
+def pick_bucket(rows: dict[str, np.ndarray], buckets: tuple[EdgeBudgets, ...]) -> EdgeBudgets:
+    """The smallest of ``buckets`` (in their order) that holds the one scene ``rows``
+    (arrays with a batch axis of 1) without dropping anything: the last holds any."""
+    need = {f: int(v.max()) for f, v in scene_sizes(rows).items()}
+    for b in buckets:
+        if all(need[f] <= getattr(b, f) for f in BUDGET_FIELDS):
+            return b
+    return buckets[-1]
+
+
 def _limits(budgets: EdgeBudgets, lane_slots: int) -> dict[str, int]:
     return {f: getattr(budgets, f) or lane_slots for f in BUDGET_FIELDS}
 

@@ -3,6 +3,7 @@ checkpoints, and loading a trained model from it for inference (eval, the API).
 
     config.json          the full Config (one per run: another one is refused)
     edge_budgets.json    the packed-batch budgets fitted on the training split
+    buckets.json         batch-1 padding budgets in a few sizes (``pipeline.fit_buckets``)
     calibration.json     the softmax temperature and where it was fitted
     checkpoints/, best/  orbax checkpoints (see ``checkpoints``)
     log.jsonl            one row per epoch
@@ -34,6 +35,7 @@ from hgcrn_jax.pipeline import EdgeBudgets, pack
 CONFIG_FILE = "config.json"
 BUDGETS_FILE = "edge_budgets.json"
 CALIBRATION_FILE = "calibration.json"
+BUCKETS_FILE = "buckets.json"
 LOG_FILE = "log.jsonl"
 PARAMS_FILE = "params.npz"
 SEP = "/"
@@ -178,6 +180,22 @@ def write_temperature(run: Path, temperature: float, fitted_on: str, step: int) 
         run / CALIBRATION_FILE,
         {"temperature": temperature, "fitted_on": fitted_on, "checkpoint_step": step},
     )
+
+
+def write_buckets(run: Path, buckets: tuple[EdgeBudgets, ...]) -> None:
+    write_json_atomic(Path(run) / BUCKETS_FILE, [b.__dict__ for b in buckets])
+
+
+def read_buckets(run: Path) -> tuple[EdgeBudgets, ...]:
+    """The run's batch-1 buckets; () for a run made before there were any (batch-1
+    forecasts then use the full per-scenario budgets)."""
+    path = Path(run) / BUCKETS_FILE
+    if not path.is_file():
+        return ()
+    try:
+        return tuple(EdgeBudgets(**d) for d in _read_json(path, "buckets"))
+    except TypeError as err:
+        raise CorruptFileError(path, f"not batch budgets ({err})") from err
 
 
 def load_temperature(run: Path) -> float:

@@ -24,23 +24,30 @@ from hgcrn_jax import schema
 from hgcrn_jax.api import Forecaster
 from hgcrn_jax.config import Config, GraphConfig
 from hgcrn_jax.errors import CorruptFileError, MissingFileError, SchemaMismatchError
-from hgcrn_jax.pipeline import full_budgets, pack
+from hgcrn_jax.pipeline import EdgeBudgets, full_budgets, pack
 
-ARTIFACT_VERSION = 1
+ARTIFACT_VERSION = 2
 FILES = {
-    "function": "forecast.stablehlo",
     "params": "params.npz",
     "config": "config.json",
     "info": "artifact.json",
 }
+PROGRAM = "forecast_{}.stablehlo"  # one per padding bucket
 
 
-def single_scene_inputs(cfg: GraphConfig) -> dict[str, np.ndarray]:
-    """The model inputs of one empty scene at ``cfg``'s per-scenario budgets: the shapes
-    and dtypes the artifact's function takes (``Forecaster.predict_arrays`` packs a real
-    scene to the same)."""
+def single_scene_inputs(cfg: GraphConfig, budgets: EdgeBudgets | None = None) -> dict:
+    """The model inputs of one empty scene packed to ``budgets`` (the per-scenario ones by
+    default): the shapes and dtypes a program of the artifact takes
+    (``Forecaster.predict_arrays`` packs a real scene to the same)."""
     rows = {k: np.zeros((1, *s), d) for k, (s, d) in schema.shapes(cfg).items()}
-    return schema.model_inputs(pack(rows, full_budgets(rows, 1)))
+    return schema.model_inputs(pack(rows, budgets or full_budgets(rows, 1)))
+
+
+def shape_key(inputs: dict) -> tuple:
+    """What tells the programs apart: the packed lane and edge rows."""
+    return tuple(np.shape(inputs[k])[-1] for k in ("e0", "e1", "e3", "map_edges")) + (
+        np.shape(inputs["lane_mask"])[0],
+    )
 
 
 def load_artifact(path: str | Path) -> Forecaster:
@@ -51,24 +58,29 @@ def load_artifact(path: str | Path) -> Forecaster:
     try:
         with zipfile.ZipFile(path) as z:
             blobs = {k: z.read(name) for k, name in FILES.items()}
-        info = json.loads(blobs["info"])
+            info = json.loads(blobs["info"])
+            programs = [z.read(PROGRAM.format(i)) for i in range(len(info.get("buckets", [])))]
+        buckets = tuple(EdgeBudgets(**b) for b in info.get("buckets", []))
         cfg = Config.from_dict(json.loads(blobs["config"]))
         with np.load(io.BytesIO(blobs["params"]), allow_pickle=False) as npz:
             params = {k: npz[k] for k in npz.files}
     except (OSError, KeyError, ValueError, TypeError, zipfile.BadZipFile) as err:
         raise CorruptFileError(path, f"not a forecasting artifact ({err})") from err
-    if info.get("version") != ARTIFACT_VERSION:
+    if info.get("version") != ARTIFACT_VERSION or not programs:
         raise SchemaMismatchError(
             path, f"artifact version {info.get('version')}, this code reads {ARTIFACT_VERSION}"
         )
-    try:
-        exported = jax.export.deserialize(bytearray(blobs["function"]))
-    except Exception as err:  # any failure means an unreadable program
-        raise CorruptFileError(path, f"cannot deserialise its program ({err})") from err
-
-    call = jax.jit(exported.call)  # one compiled call, not a re-trace per scene
+    calls = {}
+    for b, blob in zip(buckets, programs):
+        try:
+            exported = jax.export.deserialize(bytearray(blob))
+        except Exception as err:  # any failure means an unreadable program
+            raise CorruptFileError(path, f"cannot deserialise its program ({err})") from err
+        # one compiled call per bucket, not a re-trace per scene
+        calls[shape_key(single_scene_inputs(cfg.graph, b))] = jax.jit(exported.call)
 
     def predict(p, batch):
-        return call(p, schema.model_inputs(batch))
+        inputs = schema.model_inputs(batch)
+        return calls[shape_key(inputs)](p, inputs)
 
-    return Forecaster(cfg, predict, params, float(info["temperature"]))
+    return Forecaster(cfg, predict, params, float(info["temperature"]), buckets)

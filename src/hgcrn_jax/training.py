@@ -43,8 +43,15 @@ from hgcrn_jax.losses import across_devices
 from hgcrn_jax.metric_writers import MetricWriter, create_writer
 from hgcrn_jax.model import registry
 from hgcrn_jax.model.hgcrn import HGCRN
-from hgcrn_jax.pipeline import EdgeBudgets, fit_edge_budgets, pack, take, train_batches
-from hgcrn_jax.runs import LOG_FILE, prepare_run, write_temperature
+from hgcrn_jax.pipeline import (
+    EdgeBudgets,
+    fit_buckets,
+    fit_edge_budgets,
+    pack,
+    take,
+    train_batches,
+)
+from hgcrn_jax.runs import BUCKETS_FILE, LOG_FILE, prepare_run, write_buckets, write_temperature
 from hgcrn_jax.shards import load_split
 
 FINAL_METRICS_FILE = "final_val_metrics.json"
@@ -341,6 +348,8 @@ def train(
             f"the run was started on {budgets.devices} devices, this job has {devices}; "
             f"use --set train.devices={budgets.devices}",
         )
+    if not (run / BUCKETS_FILE).is_file():  # batch-1 inference shapes, fitted once
+        write_buckets(run, fit_buckets(tr.fit_sample()))
     trainer = Trainer(cfg, total, devices)
     state = trainer.init(pack(take(tr.first_rows(), np.arange(budgets.batch_size)), budgets))
     latest, best = checkpoint_managers(run)

@@ -1,0 +1,100 @@
+"""Batch-1 padding buckets: the share of the rows a forecast computes that are padding,
+with the full per-scenario budgets and with the run's buckets, and batch-1 latency both
+ways (alternating rounds over the same scenes, after compiling every shape).
+
+    python -m experiments.bench_buckets [--checkpoint RUN] [--data data/processed/tiny/val]
+
+Rows are lane nodes and edges (per snapshot for E1/E3, per relation for the map), the
+arrays the operators' matmuls and gathers run over; their padded share is the share of
+that work spent on padding. Without ``--checkpoint`` the shipped standard model is used
+(with buckets fitted on ``--data`` where the model has none).
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from experiments.report import write
+from hgcrn_jax import pretrained
+from hgcrn_jax.api import Forecaster
+from hgcrn_jax.pipeline import (
+    BUDGET_FIELDS,
+    fit_buckets,
+    full_budgets,
+    pick_bucket,
+    scene_sizes,
+    take,
+)
+from hgcrn_jax.shards import load_split
+
+
+def rows_of(budgets, cfg) -> int:
+    per = {f: getattr(budgets, f) for f in BUDGET_FIELDS}
+    return sum(v * (cfg.num_snapshots if f in ("e1", "e3") else 1) for f, v in per.items())
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--checkpoint", type=Path, default=None)
+    ap.add_argument("--data", type=Path, default=Path("data/processed/tiny/val"))
+    ap.add_argument("--scenes", type=int, default=100)
+    ap.add_argument("--rounds", type=int, default=3)
+    args = ap.parse_args(argv)
+    fc = Forecaster.from_run(args.checkpoint or pretrained.path())
+    g = fc.cfg.graph
+    data = load_split(args.data, g, fc.cfg.graph_hash())
+    n = min(args.scenes, len(data["agent_mask"]))
+    data = take(data, np.arange(n))
+    buckets = fc.buckets or fit_buckets(data)
+    bucketed, plain = replace(fc, buckets=buckets), replace(fc, buckets=())
+    sizes = scene_sizes(data)
+    real = sum(int(sizes[f].sum()) for f in BUDGET_FIELDS)
+    full = full_budgets(data, 1)
+    picks = [pick_bucket(take(data, np.array([i])), buckets) for i in range(n)]
+    rows_full = n * rows_of(full, g)
+    rows_buck = sum(rows_of(b, g) for b in picks)
+    scenes = [{k: np.asarray(v[i]) for k, v in data.items()} for i in range(n)]
+    for s in scenes:  # compile every shape first
+        bucketed.predict_arrays(s)
+    plain.predict_arrays(scenes[0])
+    times = {"full budgets": [], "buckets": []}
+    for r in range(args.rounds):
+        order = (("full budgets", plain), ("buckets", bucketed))
+        for name, f in order if r % 2 == 0 else order[::-1]:
+            t = time.perf_counter()
+            for s in scenes:
+                f.predict_arrays(s)
+            times[name].append((time.perf_counter() - t) / n)
+    out = [
+        {
+            "budgets": "full per-scenario",
+            "shapes": 1,
+            "rows computed per scene": rows_full / n,
+            "padding share": 1 - real / rows_full,
+            "batch-1 ms (median of rounds)": 1e3 * float(np.median(times["full budgets"])),
+        },
+        {
+            "budgets": "buckets",
+            "shapes": len(buckets),
+            "rows computed per scene": rows_buck / n,
+            "padding share": 1 - real / rows_buck,
+            "batch-1 ms (median of rounds)": 1e3 * float(np.median(times["buckets"])),
+        },
+    ]
+    ratio = np.array(times["buckets"]) / np.array(times["full budgets"])
+    extra = {
+        "scenes": n,
+        "buckets": [b.__dict__ for b in buckets],
+        "latency ratio buckets/full": [float(ratio.mean()), float(ratio.std())],
+    }
+    write("buckets", out, list(out[0]), extra)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
