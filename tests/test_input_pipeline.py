@@ -110,11 +110,12 @@ def test_training_streams_and_resumes_to_the_same_parameters(tiny_processed, tmp
 
     cfg = override(
         SMALL,
-        ["train.input=stream", "train.shuffle_shards=2", "train.max_steps=5", "train.epochs=5"],
+        ["train.input=stream", "train.shuffle_shards=2", "train.max_steps=3", "train.epochs=3"],
     )
     straight, resumed = tmp_path / "a", tmp_path / "b"
     train(cfg, tiny_processed, straight, log=lambda *_: None)
-    assert train(cfg, tiny_processed, resumed, log=lambda *_: None, stop_after=3)["step"] == 3
+    # stopped after one step: mid-epoch (an epoch holds at least two batches here)
+    assert train(cfg, tiny_processed, resumed, log=lambda *_: None, stop_after=1)["step"] == 1
     train(cfg, tiny_processed, resumed, log=lambda *_: None)
     a = load_trained(straight, init_state)
     b = load_trained(resumed, init_state)

@@ -55,17 +55,35 @@ print(json.dumps({"same_init": same_init, "losses": losses, "param_diff": max(di
 """
 
 
-def test_two_devices_train_like_one_on_the_same_global_batches(tiny_processed):
+TRAIN = """
+from hgcrn_jax.runs import load_trained
+from hgcrn_jax.training import init_state, train
+
+cfg = override(preset("tiny"), ["model.hidden=16", "model.num_gcm_layers=1",
+                                "train.batch_size=4", "train.warmup_steps=2", "train.epochs=3",
+                                "train.max_steps=4", "train.checkpoint_every=2",
+                                "train.input=stream"])
+data, run = Path(sys.argv[1]).parent, Path(sys.argv[2])
+assert train(cfg, data, run, log=print, stop_after=3)["step"] == 3
+train(cfg, data, run, log=print)  # resumed on both devices
+print("step", load_trained(run, init_state).checkpoint["step"])
+"""
+
+
+def test_two_devices_train_like_one_and_a_two_device_run_resumes(tiny_processed, tmp_path):
+    """One subprocess (one start-up and compile): the step on the same global batches,
+    then a streamed run on both devices that checkpoints, stops and resumes."""
     env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
+    run = tmp_path / "run"
     out = subprocess.run(
-        [sys.executable, "-c", SCRIPT, str(tiny_processed / "train")],
+        [sys.executable, "-c", SCRIPT + TRAIN, str(tiny_processed / "train"), str(run)],
         capture_output=True,
         text=True,
         env=env,
         timeout=600,
     )
     assert out.returncode == 0, out.stderr[-3000:]
-    res = json.loads(out.stdout.strip().splitlines()[-1])
+    res = json.loads(next(x for x in out.stdout.splitlines() if x.startswith('{"same_init"')))
     assert res["same_init"] == 0.0
     assert res["replicated"] and res["devices"] == 2  # parameters on both, in full
     losses = np.array(res["losses"])  # (20, 2): one device, two devices
@@ -73,38 +91,6 @@ def test_two_devices_train_like_one_on_the_same_global_batches(tiny_processed):
     # the updated parameters after every step: within 5% of one step of the learning rate
     # (2e-3), which Adam's normalised early updates amplify gradient rounding towards
     assert res["param_diff"] < 1e-4
-
-
-TRAIN = """
-import sys
-from pathlib import Path
-from hgcrn_jax.config import override, preset
-from hgcrn_jax.runs import load_trained
-from hgcrn_jax.training import init_state, train
-
-cfg = override(preset("tiny"), ["model.hidden=16", "model.num_gcm_layers=1",
-                                "train.batch_size=4", "train.warmup_steps=2", "train.epochs=3",
-                                "train.max_steps=4", "train.checkpoint_every=2",
-                                "train.input=" + sys.argv[3]])
-data, run = Path(sys.argv[1]), Path(sys.argv[2])
-assert train(cfg, data, run, log=print, stop_after=3)["step"] == 3
-train(cfg, data, run, log=print)  # resumed on both devices
-print("step", load_trained(run, init_state).checkpoint["step"])
-"""
-
-
-def test_a_two_device_run_trains_checkpoints_and_resumes(tiny_processed, tmp_path):
-    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
-    for mode in ("stream",):  # the memory input's batches are the first test's
-        run = tmp_path / mode
-        out = subprocess.run(
-            [sys.executable, "-c", TRAIN, str(tiny_processed), str(run), mode],
-            capture_output=True,
-            text=True,
-            env=env,
-            timeout=600,
-        )
-        assert out.returncode == 0, out.stderr[-3000:]
-        assert "resumed from step 3" in out.stdout
-        assert json.loads((run / "edge_budgets.json").read_text())["devices"] == 2
-        assert out.stdout.strip().splitlines()[-1].startswith("step ")
+    assert "resumed from step 3" in out.stdout
+    assert json.loads((run / "edge_budgets.json").read_text())["devices"] == 2
+    assert out.stdout.strip().splitlines()[-1].startswith("step ")
