@@ -30,12 +30,12 @@ from hgcrn_jax.metrics import METRIC_COLUMNS, TRUST_COLUMNS
 def table(res: dict) -> str:
     """The leaderboard columns, then the trust metrics, per agent group and predictor."""
     cols = METRIC_COLUMNS + TRUST_COLUMNS
-    head = f"{'':32s}" + "".join(f"{c:>17s}" for c in cols)
+    head = f"{'':32s}" + "".join(f" {c:>17s}" for c in cols)
     lines = [head]
     for group in ("focal", "scored"):
         for who in ("model", "constant_velocity"):
             m = res["metrics"][f"{who}/{group}"]
-            vals = "".join(f"{m.get(c, float('nan')):>17.3f}" for c in cols)
+            vals = "".join(f" {m.get(c, float('nan')):>17.3f}" for c in cols)
             lines.append(f"{who + ' / ' + group + ' (' + str(m.get('count', 0)) + ')':32s}{vals}")
     return "\n".join(lines)
 
