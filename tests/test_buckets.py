@@ -7,6 +7,7 @@ from dataclasses import replace
 
 import numpy as np
 
+from hgcrn_jax import schema
 from hgcrn_jax.pipeline import fit_buckets, full_budgets, pack, pick_bucket, take
 from hgcrn_jax.shards import load_split
 
@@ -16,7 +17,7 @@ def test_buckets_hold_their_scenes_and_forecast_as_the_full_budgets(trained_run,
 
     fc = Forecaster.from_run(trained_run)
     assert 2 <= len(fc.buckets) <= 4
-    assert fc.buckets[-1] == full_budgets(_masks(fc), 1)
+    assert fc.buckets[-1] == full_budgets(schema.empty_rows(fc.cfg.graph, 1), 1)
     plain = replace(fc, buckets=())
     val = load_split(tiny_processed / "val", fc.cfg.graph, fc.cfg.graph_hash())
     used = set()
@@ -31,13 +32,6 @@ def test_buckets_hold_their_scenes_and_forecast_as_the_full_budgets(trained_run,
         np.testing.assert_allclose(t1, t0, rtol=0, atol=1e-4)
         np.testing.assert_allclose(p1, p0, rtol=0, atol=1e-5)
     assert any(b != fc.buckets[-1] for b in used)  # smaller scenes took smaller shapes
-
-
-def _masks(fc):
-    from hgcrn_jax import schema
-
-    shapes = schema.shapes(fc.cfg.graph)
-    return {k: np.zeros((1, *s), bool) for k, (s, _) in shapes.items() if k.endswith("_mask")}
 
 
 def test_fitted_buckets_grow_and_end_with_the_full_budgets(tiny_processed):

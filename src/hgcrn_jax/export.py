@@ -35,18 +35,11 @@ from hgcrn_jax import schema
 from hgcrn_jax.checkpoints import quiet_checkpoint_logs
 from hgcrn_jax.errors import MissingFileError, UserError
 from hgcrn_jax.fsutil import check_output_file, write_bytes_atomic
-from hgcrn_jax.pipeline import EdgeBudgets, full_budgets
+from hgcrn_jax.pipeline import full_budgets
 from hgcrn_jax.runs import flatten
 from hgcrn_jax.serving import ARTIFACT_VERSION, FILES, PROGRAM, single_scene_inputs
 
 PLATFORMS = ("cpu", "cuda")
-
-
-def full_budgets_of(cfg) -> EdgeBudgets:
-    """The per-scenario budgets of the graph settings ``cfg`` (batch 1)."""
-    shapes = schema.shapes(cfg)
-    rows = {k: np.zeros((1, *shapes[k][0]), bool) for k in shapes if k.endswith("_mask")}
-    return full_budgets(rows, 1)
 
 
 def export(run: Path, out: Path, platforms: tuple[str, ...] = PLATFORMS) -> dict:
@@ -68,7 +61,7 @@ def export(run: Path, out: Path, platforms: tuple[str, ...] = PLATFORMS) -> dict
         params = jax.tree.unflatten(treedef, [flat_params[k] for k in names])
         return module.apply(params, inputs)
 
-    buckets = m.buckets or (full_budgets_of(m.cfg.graph),)
+    buckets = m.buckets or (full_budgets(schema.empty_rows(m.cfg.graph, 1), 1),)
     programs = []
     for b in buckets:  # one program per padding bucket: at most 4 shapes
         inputs = single_scene_inputs(m.cfg.graph, b)

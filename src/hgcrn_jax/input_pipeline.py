@@ -117,6 +117,15 @@ def epoch_plan(
     return flat[: n * batch_size].reshape(n, batch_size, 2)
 
 
+def _last_use(plan: np.ndarray, start: int) -> dict[int, int]:
+    """The last batch (from ``start`` on) that needs each shard: it leaves memory after."""
+    last = {}
+    for i in range(start, len(plan)):
+        for s in np.unique(plan[i, :, 0]):
+            last[int(s)] = i
+    return last
+
+
 def stream_batches(
     source: ShardSource,
     budgets: EdgeBudgets,
@@ -132,11 +141,7 @@ def stream_batches(
     background thread (in the caller's thread with ``background=False``: the same
     batches, for debugging)."""
     plan = epoch_plan(source.counts, seed, epoch, buffer, budgets.global_batch)
-    # the last batch that needs each shard: it is dropped from memory after that one
-    last_use = {}
-    for i in range(start, len(plan)):
-        for s in np.unique(plan[i, :, 0]):
-            last_use[int(s)] = i
+    last_use = _last_use(plan, start)
 
     def produce() -> Iterator[tuple[int, dict]]:
         cache: dict[int, dict[str, np.ndarray]] = {}
@@ -195,10 +200,7 @@ def peak_shards(
 ) -> int:
     """The most shards ``stream_batches`` holds at once in an epoch (for tests and docs)."""
     plan = epoch_plan(counts, seed, epoch, buffer, batch_size)
-    last = {}
-    for i in range(len(plan)):
-        for s in np.unique(plan[i, :, 0]):
-            last[int(s)] = i
+    last = _last_use(plan, 0)
     held, peak = set(), 0
     for i in range(len(plan)):
         held |= {int(s) for s in np.unique(plan[i, :, 0])}

@@ -245,8 +245,8 @@ def fit_buckets(
         want = {}
         for f in BUDGET_FIELDS:
             need = np.percentile(sizes[f].max(1), q) if len(sizes[f]) else 0.0
-            step = BUCKET_ROUND
-            want[f] = min(getattr(full, f), int(np.ceil(max(need, 1.0) / step) * step))
+            rounded = int(np.ceil(max(need, 1.0) / BUCKET_ROUND) * BUCKET_ROUND)
+            want[f] = min(getattr(full, f), rounded)
         b = EdgeBudgets(1, **want)
         if not out or b != out[-1]:
             out.append(b)

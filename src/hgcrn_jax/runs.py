@@ -206,9 +206,7 @@ def load_temperature(run: Path) -> float:
 
 def dummy_batch(cfg: Config, budgets: EdgeBudgets) -> dict[str, np.ndarray]:
     """An empty packed batch of the run's shapes (to build parameter structures)."""
-    shapes = schema.shapes(cfg.graph)
-    rows = {k: np.zeros((budgets.batch_size, *s), d) for k, (s, d) in shapes.items()}
-    return schema.model_inputs(pack(rows, budgets))
+    return schema.model_inputs(pack(schema.empty_rows(cfg.graph, budgets.batch_size), budgets))
 
 
 @dataclass(frozen=True)

@@ -92,6 +92,12 @@ def build_id(cfg: GraphConfig) -> str:
     return f"v{SCHEMA_VERSION}-{graph_settings_hash(cfg)}"
 
 
+def empty_rows(cfg: GraphConfig, batch: int) -> dict[str, np.ndarray]:
+    """``batch`` empty scenarios (zeros, every mask False) at ``cfg``'s shapes: what
+    parameter structures, compiled shapes and budgets are built from."""
+    return {k: np.zeros((batch, *s), d) for k, (s, d) in shapes(cfg).items()}
+
+
 def model_inputs(arrays: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     """The arrays a model may read: everything but the host-only strings and the labels."""
     return {k: v for k, v in arrays.items() if k not in HOST_ONLY and k not in LABELS}

@@ -39,7 +39,7 @@ def single_scene_inputs(cfg: GraphConfig, budgets: EdgeBudgets | None = None) ->
     """The model inputs of one empty scene packed to ``budgets`` (the per-scenario ones by
     default): the shapes and dtypes a program of the artifact takes
     (``Forecaster.predict_arrays`` packs a real scene to the same)."""
-    rows = {k: np.zeros((1, *s), d) for k, (s, d) in schema.shapes(cfg).items()}
+    rows = schema.empty_rows(cfg, 1)
     return schema.model_inputs(pack(rows, budgets or full_budgets(rows, 1)))
 
 

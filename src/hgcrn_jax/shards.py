@@ -11,7 +11,6 @@ match, and reading one verifies its checksum, so a truncated or stale shard is n
 
 from __future__ import annotations
 
-import hashlib
 import json
 import zipfile
 from pathlib import Path
@@ -21,7 +20,7 @@ import numpy as np
 from hgcrn_jax import schema
 from hgcrn_jax.config import GraphConfig
 from hgcrn_jax.errors import CorruptFileError, MissingFileError, SchemaMismatchError
-from hgcrn_jax.fsutil import atomic_path
+from hgcrn_jax.fsutil import atomic_path, sha256
 
 MANIFEST = "manifest.json"
 
@@ -32,14 +31,6 @@ def shard_name(i: int) -> str:
 
 def record_path(shard: Path) -> Path:
     return Path(shard).with_suffix(".json")
-
-
-def sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def write_shard(path: Path, rows: list[dict[str, np.ndarray]], cfg: GraphConfig) -> str:

@@ -32,11 +32,9 @@ the lanes within ``MAP_RADIUS`` of its AGENT's last observed position.
 
 from __future__ import annotations
 
-import hashlib
 import io
 import os
 import xml.etree.ElementTree as ET
-from collections.abc import Iterator
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
@@ -46,7 +44,7 @@ import pandas as pd
 from scipy.spatial import cKDTree
 
 from hgcrn_jax.errors import CorruptFileError, InvalidValuesError, MissingFileError, OutputError
-from hgcrn_jax.fsutil import write_bytes_atomic
+from hgcrn_jax.fsutil import sha256, write_bytes_atomic
 from hgcrn_jax.scenario import (
     FOCAL_TRACK,
     STEP_S,
@@ -375,14 +373,6 @@ def parse_vector_map(path: str | Path) -> CityMap:
     )
 
 
-def _digest(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
 @lru_cache(maxsize=4)
 def load_city_map(maps_dir: Path, city: str) -> CityMap:
     """The parsed map of ``city`` (PIT, MIA, or a simulated city written by
@@ -394,7 +384,7 @@ def load_city_map(maps_dir: Path, city: str) -> CityMap:
         what = "is missing" if not found else f"is ambiguous ({len(found)} files)"
         raise MissingFileError(want, f"AV1 vector map of {city} {what}")
     xml = found[0]
-    digest = _digest(xml)
+    digest = sha256(xml)
     cache = xml.parent / CACHE_DIR / f"{xml.name}.npz"
     if cache.is_file():
         try:
@@ -441,19 +431,6 @@ def read_sequence_with_map(
     maps = Path(maps_dir) if maps_dir is not None else find_maps_dir(Path(path).parent)
     city = load_city_map(maps.resolve(), scen.city)
     return scen, city.crop(scen.positions[0, NUM_OBSERVED - 1])
-
-
-def iter_split(
-    split_dir: str | Path,
-) -> Iterator[tuple[Path, Scenario | Exception, LaneMap | None]]:
-    """Yield (csv, scenario, map) per sequence; a bad one yields (csv, error, None)."""
-    for p in list_sequences(split_dir):
-        try:
-            scen, lmap = read_sequence_with_map(p)
-        except (InvalidValuesError, MissingFileError, CorruptFileError) as err:
-            yield p, err, None
-            continue
-        yield p, scen, lmap
 
 
 def write_vector_map(lmap: LaneMap, path: str | Path) -> None:

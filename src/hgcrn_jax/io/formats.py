@@ -8,7 +8,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -24,12 +24,11 @@ class DatasetFormat:
     num_future: int
     list: Callable[[Path], list[Path]]  # a split (or one scenario) -> its scenario items
     read: Callable[[Path], tuple[Scenario, LaneMap]]  # one item -> tracks and map
-    iter_split: Callable[[Path], Iterator[tuple[Path, Scenario | Exception, LaneMap | None]]]
 
 
 FORMATS: dict[str, DatasetFormat] = {
     "av2": DatasetFormat(
-        "av2", av2.NUM_OBSERVED, 60, av2.list_scenario_dirs, av2.read_scenario_dir, av2.iter_split
+        "av2", av2.NUM_OBSERVED, 60, av2.list_scenario_dirs, av2.read_scenario_dir
     ),
     "av1": DatasetFormat(
         "av1",
@@ -37,7 +36,6 @@ FORMATS: dict[str, DatasetFormat] = {
         av1.NUM_STEPS - av1.NUM_OBSERVED,
         av1.list_sequences,
         av1.read_sequence_with_map,
-        av1.iter_split,
     ),
 }
 CHOICES = ("auto", *FORMATS)
