@@ -27,10 +27,10 @@ from hgcrn_jax.metrics import METRIC_COLUMNS, OFFROAD_DISTANCE
 from hgcrn_jax.runs import CALIBRATION_FILE, train_seconds
 from hgcrn_jax.training import recalibrate, train
 
-# Each row adds one change to the row before it, from the paper's decoder and loss on the
-# data as it is now (the "before" of issue 10) to the default recipe.
-STEPS: list[tuple[str, str, str]] = [
-    # (row name, the override it adds, what it changes)
+# Each row adds one change to the row before it (or to the row it names), from the
+# paper's decoder and loss on the data as it is now to the default recipe.
+STEPS: list[tuple[str, str, str] | tuple[str, str, str, str]] = [
+    # (row name, the override it adds, what it changes[, the row it builds on])
     ("paper_baseline", "", "the paper's decoder and max-margin scores, every agent in the loss"),
     (
         "anchored",
@@ -46,19 +46,29 @@ STEPS: list[tuple[str, str, str]] = [
     ("cross_entropy", "train.score_loss=cross_entropy", "+ cross-entropy scores"),
     ("road", "train.lambda_road=0.5", "+ on-road term for the modes WTA leaves untrained"),
     ("smooth_paths", "model.decoder=smooth", "+ paths in a Bernstein basis (degree 8)"),
+    (
+        "top_mode",
+        "model.top_mode=expected_error",
+        "road + the @1 mode by least expected endpoint error",
+        "road",
+    ),
 ]
+DEFAULT_ROW = "top_mode"  # the default recipe
 PAPER = [  # every default the rows below change, set back to the paper's
     "model.decoder=paper",
     "model.local_motion=false",
     "train.score_loss=max_margin",
     "train.loss_agents=all",
     "train.lambda_road=0",
+    "model.top_mode=probability",
 ]
 
 
 def _rows() -> dict[str, tuple[str, list[str], str]]:
     rows, extra = {}, list(PAPER)
-    for name, change, what in STEPS:
+    for name, change, what, *after in STEPS:
+        if after:
+            extra = list(rows[after[0]][1])
         if change:
             key = change.split("=")[0]
             extra = [e for e in extra if not e.startswith(key + "=")] + [change]
@@ -150,12 +160,24 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, default=Path("experiments/results/quality"))
     ap.add_argument("--table-only", action="store_true", help="tabulate finished runs only")
     ap.add_argument("--real", type=Path, default=None, help="raw AV2 scenes to score too")
+    ap.add_argument(
+        "--fresh",
+        action="store_true",
+        help="ignore the results already in --out's JSON (by default a (row, seed) "
+        "recorded there is kept, not trained again, and rows not asked for stay)",
+    )
     args = ap.parse_args(argv)
+    stored = args.out.with_suffix(".json")
+    kept = json.loads(stored.read_text()) if stored.is_file() and not args.fresh else {}
     results: dict[str, list[dict]] = {}
-    for name in args.rows:
-        results[name] = []
-        for seed in args.seeds:
+    for name in ROWS:
+        results[name] = [] if name in args.rows else list(kept.get(name, []))
+        for seed in args.seeds if name in args.rows else []:
             done = args.runs / f"{name}-s{seed}" / "eval_quality.json"
+            old = next((r for r in kept.get(name, []) if r.get("seed") == seed), None)
+            if old is not None and not done.is_file():
+                results[name].append(old)  # measured before (a run directory not kept)
+                continue
             if args.table_only:
                 if done.is_file():
                     results[name].append(json.loads(done.read_text()))
@@ -177,8 +199,9 @@ def main(argv: list[str] | None = None) -> int:
         "the share of the K = 6 forecast endpoints farther than "
         f"{OFFROAD_DISTANCE} m from every lane segment, among those inside the lane crop; "
         "`backwards_modes`: the share of modes of moving agents that end behind the "
-        "agent's current position (`metrics`). The last row is not the default recipe "
-        "(it measured worse); the one before it is.",
+        "agent's current position (`metrics`). The rows up to smooth_paths rank modes by "
+        "probability; top_mode builds on road (smooth_paths measured worse) and is the "
+        f"default recipe ({DEFAULT_ROW}).",
         "",
     ]
     everyone = [r for rs in results.values() for r in rs]

@@ -93,7 +93,7 @@ def per_scene(data, traj, probs) -> dict[str, list[float]]:
 
 
 def _evaluate(run: Path, data_root: Path) -> dict:
-    from hgcrn_jax.evaluation import load_data, predict_split, score, softmax
+    from hgcrn_jax.evaluation import load_data, predict_split, probabilities, score
     from hgcrn_jax.inference import load_model
 
     model = load_model(run)
@@ -101,7 +101,7 @@ def _evaluate(run: Path, data_root: Path) -> dict:
     for split in splits(data_root):
         data, _, _ = load_data(data_root / split, model.cfg)
         traj, sc = predict_split(model.predict, model.params, data, model.budgets)
-        probs = softmax(sc / model.temperature)
+        probs = probabilities(traj, sc, model.temperature, model.cfg.model.top_mode)
         out[split] = {
             "metrics": score(data, traj, probs, model.cfg.graph.lane_radius),
             "scenes": per_scene(data, traj, probs),

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pytest
 
 from hgcrn_jax import metrics
 from hgcrn_jax.evaluation import constant_velocity
@@ -174,3 +175,25 @@ def test_drivable_area_compliance_counts_the_modes_that_never_leave_the_lanes():
     }
     res = trust(data, modes, np.ones((1, 1), bool), lane_radius=123.5)
     assert res["DAC"] == 0.5  # one of the two judged modes stays on the road
+
+
+def test_the_top_mode_is_the_one_of_least_expected_endpoint_error():
+    from hgcrn_jax.evaluation import rank_top_mode
+
+    # three modes ending 0, 10 and 20 m ahead; the most probable is the extreme one
+    ends = np.array([[0.0, 0.0], [10.0, 0.0], [20.0, 0.0]])
+    traj = np.repeat(ends[:, None, :], 4, axis=1)[None]  # (1, K=3, F=4, 2)
+    p = np.array([[0.4, 0.35, 0.25]])
+    # expected |end_k - end_j|: 8.5, 6.5 and 11.5 m -> the middle mode becomes the top one
+    out = rank_top_mode(traj, p, "expected_error")
+    np.testing.assert_allclose(out, [[0.35, 0.4, 0.25]])
+    assert rank_top_mode(traj, p, "probability") is p
+    central = np.array([[0.3, 0.45, 0.25]])  # already the top one: nothing moves
+    np.testing.assert_array_equal(rank_top_mode(traj, central, "expected_error"), central)
+    rng = np.random.default_rng(0)
+    many = rng.dirichlet(np.ones(6), size=(5, 7))  # (5, 7, K=6)
+    paths = rng.normal(size=(5, 7, 6, 3, 2))
+    ranked = rank_top_mode(paths, many, "expected_error")
+    np.testing.assert_array_equal(np.sort(ranked, -1), np.sort(many, -1))  # a swap only
+    with pytest.raises(ValueError, match="top_mode"):
+        rank_top_mode(traj, p, "median")

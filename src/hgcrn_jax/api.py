@@ -15,7 +15,7 @@ import numpy as np
 
 from hgcrn_jax import schema
 from hgcrn_jax.config import Config
-from hgcrn_jax.evaluation import softmax
+from hgcrn_jax.evaluation import probabilities
 from hgcrn_jax.graph.build import build_graph
 from hgcrn_jax.io.formats import read_any
 from hgcrn_jax.pipeline import full_budgets, pack, pick_bucket
@@ -55,7 +55,8 @@ class Forecaster:
         budgets = pick_bucket(rows, self.buckets) if self.buckets else full_budgets(rows, 1)
         batch = pack(rows, budgets)
         traj, scores = self.predict(self.params, batch)
-        return np.asarray(traj)[0], softmax(np.asarray(scores, np.float64) / self.temperature)[0]
+        traj = np.asarray(traj)[0]
+        return traj, probabilities(traj, scores[0], self.temperature, self.cfg.model.top_mode)
 
     def forecast(
         self, scenario_dir: str | Path, all_agents: bool = False

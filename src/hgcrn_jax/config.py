@@ -75,6 +75,7 @@ class GraphConfig:
 # by ``model.registry.check`` when a model is built, since plugins can add to them
 CHOICES: dict[str, tuple[str, ...]] = {
     "model.norm": ("nodes", "all", "none"),
+    "model.top_mode": ("expected_error", "probability"),
     "train.score_loss": ("max_margin", "cross_entropy"),
     "train.loss_agents": ("dynamic", "all"),
     "train.input": ("memory", "stream"),
@@ -134,6 +135,11 @@ class ModelConfig:
     # recompute each snapshot's activations in the backward pass: at av2, batch 32, XLA
     # plans 2.0 GiB of temporaries instead of 8.6, and on CPU the step is faster too
     remat: bool = False
+    # which mode is given the highest probability (the @1 forecast): expected_error, the
+    # one nearest the others' endpoints on average under the forecast's own probabilities
+    # (a minimum-Bayes-risk choice), or probability, the most probable one (the paper's);
+    # an inference-time choice (evaluation.rank_top_mode), training is the same for both
+    top_mode: str = "expected_error"
 
     def __post_init__(self) -> None:
         _check_choices("model", self)

@@ -34,6 +34,38 @@ def softmax(x: np.ndarray) -> np.ndarray:
     return e / e.sum(-1, keepdims=True)
 
 
+def rank_top_mode(traj: np.ndarray, probs: np.ndarray, how: str) -> np.ndarray:
+    """traj (..., K, F, 2), probs (..., K) -> probs with the top mode chosen by ``how``
+    (``model.top_mode``). ``probability`` leaves them as they are. ``expected_error``
+    gives the largest probability to the mode whose endpoint is nearest, in expectation
+    under ``probs`` themselves, to the endpoint of the mode that will turn out best:
+    argmin_k sum_j p_j |end_k - end_j|, the minimum-Bayes-risk choice for minFDE@1. Under
+    winner-takes-all training the most probable mode is often an extreme one (a braking
+    or an accelerating variant of the same path); the central one is what a single
+    forecast should be. The two modes swap probabilities, so the set of K probabilities,
+    and every K = 6 metric except through the Brier term of the best mode, is unchanged."""
+    if how == "probability":
+        return probs
+    if how != "expected_error":
+        raise ValueError(f"model.top_mode={how!r}: expected_error or probability")
+    end = traj[..., -1, :]  # (..., K, 2)
+    dist = np.linalg.norm(end[..., :, None, :] - end[..., None, :, :], axis=-1)  # (..., K, K)
+    risk = (dist * probs[..., None, :]).sum(-1)  # (..., K)
+    central, top = risk.argmin(-1)[..., None], probs.argmax(-1)[..., None]
+    out = probs.copy()
+    np.put_along_axis(out, central, np.take_along_axis(probs, top, -1), -1)
+    np.put_along_axis(out, top, np.take_along_axis(probs, central, -1), -1)
+    return out
+
+
+def probabilities(
+    traj: np.ndarray, scores: np.ndarray, temperature: float, top_mode: str
+) -> np.ndarray:
+    """The forecast's probabilities (..., K) from the model's scores: softmax(scores / T),
+    the top mode chosen by ``top_mode`` (``rank_top_mode``)."""
+    return rank_top_mode(traj, softmax(np.asarray(scores, np.float64) / temperature), top_mode)
+
+
 def predict_split(
     predict: Callable,
     params,

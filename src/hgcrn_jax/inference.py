@@ -14,7 +14,15 @@ from tqdm import tqdm
 
 from hgcrn_jax.config import Config
 from hgcrn_jax.ensemble import combine, members, predict_members
-from hgcrn_jax.evaluation import eligible, load_data, predict_split, score, softmax, truncation
+from hgcrn_jax.evaluation import (
+    eligible,
+    load_data,
+    predict_split,
+    probabilities,
+    rank_top_mode,
+    score,
+    truncation,
+)
 from hgcrn_jax.fsutil import check_output_file, ensure_dir
 from hgcrn_jax.io.formats import read_any
 from hgcrn_jax.metrics import per_agent
@@ -102,11 +110,12 @@ def evaluate(
         bar = tqdm(total=n, desc="predict", unit="scen", file=sys.stderr, disable=None)
         traj, scores = predict_split(model.predict, model.params, data, model.budgets, progress=bar)
         bar.close()
-        probs = softmax(scores / model.temperature)
-    else:
+        probs = probabilities(traj, scores, model.temperature, cfg.model.top_mode)
+    else:  # members as they score; the top mode is chosen among the cluster centres
         m_traj, m_probs, _ = predict_members(models, lambda c: data_for(c)[0])
         keep = data["agent_mask"] & data["agent_valid"][:, -1]
         traj, probs = combine(m_traj, m_probs, keep, cluster_mode)
+        probs = rank_top_mode(traj, probs, cfg.model.top_mode)
     cut = truncation(data)
     if cut["scenes"]:
         log(
