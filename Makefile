@@ -86,6 +86,8 @@ bench: bench-preprocess $(PROC)/tiny/test/manifest.json
 	$(BIN)/python -m experiments.bench_model
 	$(BIN)/python -m experiments.profile_step
 	$(BIN)/python -m experiments.bench_input --data $(PROC)/tiny
+	$(BIN)/python -m experiments.bench_devices --data $(PROC)/tiny
+	$(BIN)/python -m experiments.bench_memory --data $(PROC)/tiny
 	$(BIN)/python -m experiments.bench_export
 	$(BIN)/python -m experiments.bench_buckets --data $(PROC)/tiny/val
 	$(BIN)/python -m experiments.bench_av1_map

@@ -14,6 +14,7 @@ from conftest import SMALL
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from experiments.bench_memory import repeat_split
 from hgcrn_jax.config import override
 from hgcrn_jax.errors import CorruptFileError
 from hgcrn_jax.input_pipeline import ShardSource, epoch_plan, peak_shards, stream_batches
@@ -138,22 +139,6 @@ print(n, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
 """
 
 
-def _copies(split, out, times: int):
-    """``split`` repeated ``times`` over (links to its shards, records and checksums)."""
-    m = json.loads((split / "manifest.json").read_text())
-    out.mkdir()
-    names, sums = [], {}
-    for k in range(times):
-        for j, name in enumerate(m["shards"]):
-            new = f"shard_{k * len(m['shards']) + j:05d}.npz"
-            (out / new).symlink_to((split / name).resolve())
-            shutil.copy(split / name.replace(".npz", ".json"), out / new.replace(".npz", ".json"))
-            names.append(new)
-            sums[new] = m["checksums"][name]
-    (out / "manifest.json").write_text(json.dumps({**m, "shards": names, "checksums": sums}))
-    return out
-
-
 def test_peak_memory_does_not_grow_with_the_split(tiny_processed, tmp_path):
     import subprocess
     import sys
@@ -161,7 +146,7 @@ def test_peak_memory_does_not_grow_with_the_split(tiny_processed, tmp_path):
     split = tiny_processed / "train"
     got = {}
     for times in (1, 100):
-        d = _copies(split, tmp_path / f"x{times}", times)
+        d = repeat_split(split, tmp_path / f"x{times}", times)
         out = subprocess.run(
             [sys.executable, "-c", RSS, str(d)], capture_output=True, text=True, check=True
         ).stdout.split()

@@ -39,7 +39,7 @@ while steps < 20:
     for (_, b1), (_, b2) in pairs:
         host = jax.tree.map(np.asarray, s1)
         s1, p1 = t1.train_step(jax.device_put(host), b1)
-        s2, p2 = t2.train_step(t2.place(host), t2.put(b2))
+        s2, p2 = t2.step(t2.place(host), t2.put(b2))
         losses.append([float(p1["loss"]), float(p2["loss"])])
         pa, pb = jax.tree.leaves(s1["params"]), jax.tree.leaves(s2["params"])
         diffs.append(max(float(np.abs(np.asarray(a) - np.asarray(b)).max())
@@ -55,28 +55,12 @@ print(json.dumps({"same_init": same_init, "losses": losses, "param_diff": max(di
 """
 
 
-TRAIN = """
-from hgcrn_jax.runs import load_trained
-from hgcrn_jax.training import init_state, train
-
-cfg = override(preset("tiny"), ["model.hidden=16", "model.num_gcm_layers=1",
-                                "train.batch_size=4", "train.warmup_steps=2", "train.epochs=3",
-                                "train.max_steps=4", "train.checkpoint_every=2",
-                                "train.input=stream"])
-data, run = Path(sys.argv[1]).parent, Path(sys.argv[2])
-assert train(cfg, data, run, log=print, stop_after=3)["step"] == 3
-train(cfg, data, run, log=print)  # resumed on both devices
-print("step", load_trained(run, init_state).checkpoint["step"])
-"""
-
-
-def test_two_devices_train_like_one_and_a_two_device_run_resumes(tiny_processed, tmp_path):
-    """One subprocess (one start-up and compile): the step on the same global batches,
-    then a streamed run on both devices that checkpoints, stops and resumes."""
+def test_two_devices_train_like_one(tiny_processed):
+    """One subprocess: the step on the same global batches. A streamed data-parallel run
+    that checkpoints, stops and resumes is tested over two processes (test_multihost)."""
     env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
-    run = tmp_path / "run"
     out = subprocess.run(
-        [sys.executable, "-c", SCRIPT + TRAIN, str(tiny_processed / "train"), str(run)],
+        [sys.executable, "-c", SCRIPT, str(tiny_processed / "train")],
         capture_output=True,
         text=True,
         env=env,
@@ -91,6 +75,3 @@ def test_two_devices_train_like_one_and_a_two_device_run_resumes(tiny_processed,
     # the updated parameters after every step: within 5% of one step of the learning rate
     # (2e-3), which Adam's normalised early updates amplify gradient rounding towards
     assert res["param_diff"] < 1e-4
-    assert "resumed from step 3" in out.stdout
-    assert json.loads((run / "edge_budgets.json").read_text())["devices"] == 2
-    assert out.stdout.strip().splitlines()[-1].startswith("step ")

@@ -15,7 +15,10 @@ step. A shard stays in memory while the remaining batches of its window need it:
 most two windows, ``2 x buffer`` shards, at a time.
 
 Each process of a multi-host job streams a disjoint subset of the shards
-(``process_index::process_count``).
+(``shards.process_shards``) with a plan of its own over them: the processes' batches
+together hold each scene of the epoch at most once. A global batch is therefore made of
+other scenes with 2 processes than with 1, as with any loader sharded by host; each
+process's batches are deterministic in (seed, epoch, process index, process count).
 
 Written here rather than taken from Grain: our shards are checksummed .npz files whose
 plan must be computable from their records, packing happens per batch with budgets, and
@@ -39,6 +42,7 @@ from hgcrn_jax.pipeline import EdgeBudgets, pack_batch
 from hgcrn_jax.shards import (
     MANIFEST,
     check_manifest,
+    process_shards,
     read_manifest,
     read_record,
     read_shard,
@@ -67,7 +71,7 @@ class ShardSource:
         manifest = read_manifest(split_dir)
         check_manifest(manifest, cfg, graph_hash, str(split_dir / MANIFEST))
         sums = manifest.get("checksums", {})
-        names = list(manifest["shards"])[process_index::process_count]
+        names = process_shards(manifest["shards"], process_index, process_count)
         counts = []
         for n in names:
             rec = read_record(split_dir / n)

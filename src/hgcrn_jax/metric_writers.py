@@ -59,6 +59,19 @@ class TensorBoardWriter:
         self._w.close()
 
 
+class NullWriter:
+    """Writes nothing: the writer of a multi-host job's processes other than the first."""
+
+    def write_scalars(self, step: int, scalars: dict[str, float]) -> None:
+        pass
+
+    def flush(self) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+
 def create_writer(run: Path) -> MetricWriter:
     """The metric writer of a run directory."""
     return TensorBoardWriter(Path(run) / TENSORBOARD_DIR)

@@ -128,19 +128,32 @@ def check_manifest(manifest: dict, cfg: GraphConfig, graph_hash: str, source: st
         )
 
 
-def load_split(split_dir: Path, cfg: GraphConfig, graph_hash: str) -> dict[str, np.ndarray]:
-    """All shards of a split concatenated (scenario axis first), each verified against the
-    manifest's checksum and the schema."""
+def process_shards(names: list[str], process_index: int = 0, process_count: int = 1) -> list[str]:
+    """The shards one process of a multi-host job reads: every ``process_count``-th from
+    its index on, so the processes' subsets are disjoint and cover the split."""
+    return list(names)[process_index::process_count]
+
+
+def load_split(
+    split_dir: Path,
+    cfg: GraphConfig,
+    graph_hash: str,
+    process_index: int = 0,
+    process_count: int = 1,
+) -> dict[str, np.ndarray]:
+    """All shards of a split (of this process's subset, ``process_shards``) concatenated
+    (scenario axis first), each verified against the manifest's checksum and the schema."""
     split_dir = Path(split_dir)
     manifest = read_manifest(split_dir)
     check_manifest(manifest, cfg, graph_hash, str(split_dir / MANIFEST))
     sums = manifest.get("checksums", {})
-    missing = [s for s in manifest["shards"] if s not in sums]
+    names = process_shards(manifest["shards"], process_index, process_count)
+    missing = [s for s in names if s not in sums]
     if missing:  # every manifest of this schema lists one per shard
         raise CorruptFileError(
             split_dir / MANIFEST, f"no checksum of {missing[0]}: preprocess again"
         )
-    parts = [read_shard(split_dir / s, cfg, sums[s]) for s in manifest["shards"]]
+    parts = [read_shard(split_dir / s, cfg, sums[s]) for s in names]
     parts = [p for p in parts if len(p["scenario_id"])]
     if not parts:
         return schema.stack([], cfg)

@@ -2,6 +2,9 @@
 
 A thin CLI over ``hgcrn_jax.training``: rerunning the same command resumes the run from
 its latest checkpoint; ``--stop-after N`` ends an invocation after N steps (checkpointed).
+A multi-host job runs this command once per host with ``--coordinator HOST:PORT
+--num-processes N --process-id I`` (or JAX's environment variables; ``--coordinator auto``
+under SLURM, Open MPI or Kubernetes), see ``hgcrn_jax.distributed``.
 """
 
 from __future__ import annotations
@@ -11,8 +14,10 @@ import json
 import sys
 from pathlib import Path
 
+from hgcrn_jax import distributed
 from hgcrn_jax.checkpoints import quiet_checkpoint_logs
 from hgcrn_jax.config import add_config_args, config_from_args
+from hgcrn_jax.distributed import Cluster
 from hgcrn_jax.errors import MissingFileError, UserError
 from hgcrn_jax.training import NonFiniteLossError, train
 
@@ -39,9 +44,19 @@ def main(argv: list[str] | None = None) -> int:
         metavar="N",
         help="stop this invocation after N steps (checkpointed; rerun resumes)",
     )
+    ap.add_argument(
+        "--coordinator",
+        metavar="HOST:PORT",
+        help="multi-host job: the first process's address (or 'auto': from SLURM, Open MPI, "
+        "Kubernetes); default $JAX_COORDINATOR_ADDRESS, none: one process",
+    )
+    ap.add_argument("--num-processes", type=int, help="multi-host job: the processes in it")
+    ap.add_argument("--process-id", type=int, help="multi-host job: this process, 0..N-1")
     add_config_args(ap)
     args = ap.parse_args(argv)
     try:
+        cluster = Cluster.from_args(args.coordinator, args.num_processes, args.process_id)
+        distributed.initialize(cluster)
         cfg = config_from_args(args)
         if not args.data.is_dir():
             raise MissingFileError(args.data, "data directory does not exist")
@@ -49,7 +64,8 @@ def main(argv: list[str] | None = None) -> int:
     except (UserError, NonFiniteLossError, ValueError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
-    print(json.dumps(final, indent=1))
+    if distributed.is_primary():
+        print(json.dumps(final, indent=1))
     return 0
 
 

@@ -14,6 +14,7 @@ from __future__ import annotations
 import json
 import sys
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -26,7 +27,7 @@ import orbax.checkpoint as ocp
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from tqdm import tqdm
 
-from hgcrn_jax import schema
+from hgcrn_jax import distributed, schema
 from hgcrn_jax.checkpoints import checkpoint_managers, close, read_meta, restore, save
 from hgcrn_jax.config import Config
 from hgcrn_jax.errors import InputError
@@ -40,7 +41,7 @@ from hgcrn_jax.evaluation import (
 from hgcrn_jax.fsutil import write_json_atomic
 from hgcrn_jax.input_pipeline import ShardSource, stream_batches
 from hgcrn_jax.losses import across_devices
-from hgcrn_jax.metric_writers import MetricWriter, create_writer
+from hgcrn_jax.metric_writers import MetricWriter, NullWriter, create_writer
 from hgcrn_jax.model import registry
 from hgcrn_jax.model.hgcrn import HGCRN
 from hgcrn_jax.pipeline import (
@@ -56,6 +57,8 @@ from hgcrn_jax.shards import load_split
 
 FINAL_METRICS_FILE = "final_val_metrics.json"
 LOG_EVERY = 20  # steps between reads of the loss from the device (no sync per step)
+# what ``Trainer.put`` keeps on the host: the loop's counters, read with no device sync
+HOST_KEYS = ("overflow", "scenes")
 
 
 class NonFiniteLossError(RuntimeError):
@@ -67,7 +70,9 @@ class Trainer:
     """The compiled functions and optimizer of one configuration. With ``devices`` > 1
     the train step is data-parallel: batches carry a leading device axis (one pack per
     device, ``pipeline.pack_batch``) sharded over a ``data`` mesh axis, the state is
-    replicated, and XLA inserts the gradient all-reduce; still one jitted step."""
+    replicated, and XLA inserts the gradient all-reduce; still one jitted step. In a
+    multi-host job the mesh spans every process's devices and each process puts the
+    packs of its own devices (``put``)."""
 
     cfg: Config
     total_steps: int
@@ -89,10 +94,13 @@ class Trainer:
         self.tx = optax.chain(
             optax.clip_by_global_norm(t.grad_clip), optax.adamw(sched, weight_decay=t.weight_decay)
         )
+        self.local_devices = 1  # of this process, in the mesh
         if self.devices == 1:
             self.train_step = jax.jit(self._train_step, donate_argnums=(0,))
         else:
             mesh = Mesh(np.asarray(jax.devices()[: self.devices]), ("data",))
+            here = jax.process_index()
+            self.local_devices = sum(d.process_index == here for d in mesh.devices.flat)
             self.replicated = NamedSharding(mesh, PartitionSpec())
             self.sharded = NamedSharding(mesh, PartitionSpec("data"))
             self.train_step = jax.jit(
@@ -119,14 +127,37 @@ class Trainer:
         return self.place(state)
 
     def put(self, batch: dict[str, np.ndarray]) -> dict:
-        """A packed batch on the devices the step reads it from; the overflow count stays
-        on the host (the loop reads it without a device sync)."""
-        where = self.sharded if self.devices > 1 else None
-        return {k: v if k == "overflow" else jax.device_put(v, where) for k, v in batch.items()}
+        """A packed batch on the devices the step reads it from. With several devices it
+        holds this process's packs (L, ...), which become its shards of the global (D, ...)
+        batch. The loop's counters (``HOST_KEYS``: dropped edges, real scenes) are
+        computed here and stay on the host, so reading them needs no device sync."""
+        host = {"overflow": batch["overflow"], "scenes": int(batch["agent_mask"][..., 0].sum())}
+        rest = {k: v for k, v in batch.items() if k not in HOST_KEYS}
+        if self.devices == 1:
+            return {**jax.device_put(rest), **host}
+        if self.local_devices == 1:  # one pack, unstacked: it is this process's (1, ...)
+            rest = {k: v[None] for k, v in rest.items()}
+        glob = jax.make_array_from_process_local_data
+        return {**{k: glob(self.sharded, v) for k, v in rest.items()}, **host}
+
+    def step(self, state, batch: dict):
+        """One train step on a batch from ``put`` (its host counters left out)."""
+        return self.train_step(state, {k: v for k, v in batch.items() if k not in HOST_KEYS})
 
     def place(self, state):
-        """The state where the train step wants it: replicated over the devices."""
-        return state if self.devices == 1 else jax.device_put(state, self.replicated)
+        """The state where the train step wants it: replicated over the devices (every
+        process holds the same values, so each puts its own replicas)."""
+        if self.devices == 1:
+            return state
+        if jax.process_count() == 1:
+            return jax.device_put(state, self.replicated)
+
+        def one(x):
+            if isinstance(x, jax.Array) and x.sharding == self.replicated:
+                return x  # restored by orbax into the mesh already
+            return jax.make_array_from_process_local_data(self.replicated, np.asarray(x))
+
+        return jax.tree.map(one, state)
 
     def _train_step(self, state, batch):
         inputs = schema.model_inputs(batch)
@@ -164,26 +195,54 @@ class Trainer:
 
 @dataclass
 class TrainData:
-    """The training split, loaded whole (``train.input=memory``) or streamed from its
-    shards (``stream``, ``input_pipeline``); either gives an epoch's batches from any
-    batch on, deterministic in (seed, epoch)."""
+    """This process's training scenes, loaded whole (``train.input=memory``) or streamed
+    from its shards (``stream``, ``input_pipeline``); either gives an epoch's batches from
+    any batch on, deterministic in (seed, epoch). In a multi-host job each process holds
+    a disjoint subset of the shards (``shards.process_shards``) and packs the scenes of its
+    own devices; every process takes the same number of steps per epoch (``per_epoch``:
+    the fewest any process's shards fill)."""
 
     cfg: Config
     arrays: dict[str, np.ndarray] | None = None
     source: ShardSource | None = None
+    split_dir: Path | None = None
+    process_index: int = 0
+    process_count: int = 1
 
     @staticmethod
-    def open(split_dir: Path, cfg: Config) -> TrainData:
+    def open(
+        split_dir: Path, cfg: Config, process_index: int = 0, process_count: int = 1
+    ) -> TrainData:
+        h, share = cfg.graph_hash(), (process_index, process_count)
         if cfg.train.input == "stream":
-            return TrainData(cfg, source=ShardSource.open(split_dir, cfg.graph, cfg.graph_hash()))
-        return TrainData(cfg, arrays=load_split(split_dir, cfg.graph, cfg.graph_hash()))
+            src = ShardSource.open(split_dir, cfg.graph, h, *share)
+            return TrainData(cfg, None, src, split_dir, *share)
+        arrays = load_split(split_dir, cfg.graph, h, *share)
+        return TrainData(cfg, arrays, None, split_dir, *share)
 
     @property
     def num_scenarios(self) -> int:
+        """Scenes of this process."""
         return self.source.num_scenarios if self.source else len(self.arrays["agent_mask"])
 
+    def per_epoch(self, local_batch: int) -> int:
+        """Steps per epoch with ``local_batch`` scenes per process and step."""
+        if self.process_count == 1:
+            return self.num_scenarios // local_batch
+        g, h = self.cfg.graph, self.cfg.graph_hash()
+        totals = [
+            ShardSource.open(self.split_dir, g, h, p, self.process_count).num_scenarios
+            for p in range(self.process_count)
+        ]
+        return min(totals) // local_batch
+
     def fit_sample(self) -> dict[str, np.ndarray]:
-        """What the batch budgets are fitted on: the split, or its first shards."""
+        """What the batch budgets are fitted on: the split, or its first shards. In a
+        multi-host job the first shards of the whole split, so that every process fits
+        the same budgets."""
+        if self.process_count > 1:
+            whole = ShardSource.open(self.split_dir, self.cfg.graph, self.cfg.graph_hash())
+            return whole.sample(self.cfg.train.budget_scenes)
         return self.source.sample(self.cfg.train.budget_scenes) if self.source else self.arrays
 
     def first_rows(self) -> dict[str, np.ndarray]:
@@ -191,24 +250,37 @@ class TrainData:
         rows = self.source.sample(self.cfg.train.batch_size) if self.source else self.arrays
         return take(rows, np.arange(self.cfg.train.batch_size))
 
-    def batches(self, budgets: EdgeBudgets, epoch: int, start: int, transfer=None):
-        """``transfer``: what the stream's read-ahead thread does with a packed batch
-        (``Trainer.put``: onto the devices, overlapping the step)."""
+    def batches(
+        self, budgets: EdgeBudgets, epoch: int, start: int, transfer=None, stop: int = 0
+    ) -> Iterator[tuple[int, dict]]:
+        """Batches ``start`` .. ``stop`` (0: the epoch's end) of ``epoch``. ``budgets``
+        are this process's (``devices``: its own devices). ``transfer``: what is done
+        with a packed batch (``Trainer.put``: onto the devices; for a stream in the
+        read-ahead thread, overlapping the step)."""
         t = self.cfg.train
         if self.source is None:
-            return train_batches(self.arrays, budgets, t.seed, epoch, start)
-        return stream_batches(
-            self.source, budgets, t.seed, epoch, start, t.shuffle_shards, transfer=transfer
-        )
+            it = train_batches(self.arrays, budgets, t.seed, epoch, start)
+            if transfer is not None:
+                it = ((i, transfer(b)) for i, b in it)
+        else:
+            it = stream_batches(
+                self.source, budgets, t.seed, epoch, start, t.shuffle_shards, transfer=transfer
+            )
+        for i, b in it:
+            if stop and i >= stop:
+                return
+            yield i, b
 
 
 def num_devices(cfg: Config) -> int:
-    """The data-parallel device count of ``cfg`` (``train.devices``; 0: all local ones),
-    refused unless it divides the batch."""
-    have = jax.local_device_count()
+    """The data-parallel device count of ``cfg`` (``train.devices``; 0: all of them, over
+    every process of a multi-host job), refused unless it divides the batch."""
+    have = jax.device_count()
     d = cfg.train.devices or have
     if d > have:
         raise InputError("train.devices", f"{d} devices asked for, {have} present")
+    if jax.process_count() > 1 and d != have:
+        raise InputError("train.devices", f"a multi-host job trains on all {have} devices, not {d}")
     if cfg.train.batch_size % d:
         raise InputError(
             "train.batch_size", f"{cfg.train.batch_size} scenes do not split over {d} devices"
@@ -314,46 +386,55 @@ def train(
     cfg: Config, data_root: Path, run: Path, log=print, stop_after: int = 0
 ) -> dict[str, Any]:
     """Train (or resume) and return the final validation metrics. ``stop_after`` ends this
-    invocation after that many steps (with a checkpoint), e.g. for a timed job slot."""
+    invocation after that many steps (with a checkpoint), e.g. for a timed job slot. In a
+    multi-host job (``distributed.initialize`` first) every process calls this with the
+    same arguments; only the primary one writes the run's files and logs."""
     try:
         registry.load_plugins(cfg.plugins)
     except (FileNotFoundError, ImportError) as err:
         raise InputError(cfg.plugins[0] if cfg.plugins else "--plugin", str(err)) from err
     registry.check(cfg)  # an unknown part is refused before any data is read
     t = cfg.train
-    tr = TrainData.open(data_root / "train", cfg)
+    primary = distributed.is_primary()
+    if not primary:
+        log = _quiet
+    n_proc, me = distributed.process_count(), distributed.process_index()
+    devices = num_devices(cfg)
+    tr = TrainData.open(data_root / "train", cfg, me, n_proc)
     val = load_split(data_root / "val", cfg.graph, cfg.graph_hash())
-    n_train = tr.num_scenarios
-    per_epoch = n_train // t.batch_size
+    per_epoch = tr.per_epoch(t.batch_size // n_proc)
     if per_epoch == 0:
         raise InputError(
-            data_root / "train", f"{n_train} scenarios, fewer than one batch of {t.batch_size}"
+            data_root / "train",
+            f"{tr.num_scenarios} scenarios, fewer than one batch of {t.batch_size}"
+            + (f" over {n_proc} processes" if n_proc > 1 else ""),
         )
     if not len(val["agent_mask"]):
         raise InputError(data_root / "val", "the validation split holds no scenario")
     total = per_epoch * t.epochs
     if t.max_steps:
         total = min(total, t.max_steps)
-    devices = num_devices(cfg)
-    budgets = prepare_run(
-        run,
-        cfg,
-        lambda: replace(
-            fit_edge_budgets(tr.fit_sample(), t.batch_size // devices), devices=devices
-        ),
-    )
+
+    def fit() -> EdgeBudgets:
+        return replace(fit_edge_budgets(tr.fit_sample(), t.batch_size // devices), devices=devices)
+
+    if primary:  # the others read what it wrote (or what was there)
+        budgets = prepare_run(run, cfg, fit)
+        if not (run / BUCKETS_FILE).is_file():  # batch-1 inference shapes, fitted once
+            write_buckets(run, fit_buckets(tr.fit_sample()))
+    distributed.barrier("run directory prepared")
+    if not primary:
+        budgets = prepare_run(run, cfg, fit)
     if budgets.devices != devices:
         raise InputError(
             run / "edge_budgets.json",
             f"the run was started on {budgets.devices} devices, this job has {devices}; "
             f"use --set train.devices={budgets.devices}",
         )
-    if not (run / BUCKETS_FILE).is_file():  # batch-1 inference shapes, fitted once
-        write_buckets(run, fit_buckets(tr.fit_sample()))
     trainer = Trainer(cfg, total, devices)
     state = trainer.init(pack(take(tr.first_rows(), np.arange(budgets.batch_size)), budgets))
     latest, best = checkpoint_managers(run)
-    writer = create_writer(run)
+    writer = create_writer(run) if primary else NullWriter()
     try:
         return _loop(
             cfg,
@@ -365,7 +446,7 @@ def train(
             run,
             (latest, best),
             writer,
-            total,
+            (per_epoch, total),
             log,
             stop_after,
         )
@@ -374,11 +455,17 @@ def train(
         writer.close()
 
 
-def _loop(cfg, trainer, state, tr, val, budgets, run, managers, writer, total, log, stop_after):
+def _quiet(*_: Any) -> None:
+    """The log of a process other than the primary one: nothing."""
+
+
+def _loop(cfg, trainer, state, tr, val, budgets, run, managers, writer, steps, log, stop_after):
     t = cfg.train
     latest, best = managers
+    per_epoch, total = steps
+    primary = distributed.is_primary()
+    local = replace(budgets, devices=trainer.local_devices)  # this process's packs
     progress = _Progress(writer, trainer.schedule)
-    per_epoch = tr.num_scenarios // t.batch_size
     meta = {"epoch": 0, "batch": 0, "best": None, "loss_sum": 0.0, "loss_count": 0, "dropped": 0}
     meta["seconds"] = 0.0  # training time of the state, summed over resumed invocations
     if latest.latest_step() is not None:
@@ -402,15 +489,15 @@ def _loop(cfg, trainer, state, tr, val, budgets, run, managers, writer, total, l
             desc=f"epoch {epoch + 1}/{t.epochs}",
             unit="batch",
             file=sys.stderr,
-            disable=None,
+            disable=None if primary else True,
         )
         pending: list[tuple[int, int, int, Any]] = []
 
         progress.start = time.perf_counter()  # the rates leave validation time out
-        for i, batch in tr.batches(budgets, epoch, start, transfer=trainer.put):
-            meta["dropped"] += int(np.sum(batch["overflow"]))
-            progress.scenes += int(batch["agent_mask"][..., 0].sum())  # real, not padding
-            state, parts = trainer.train_step(state, batch)
+        for i, batch in tr.batches(local, epoch, start, transfer=trainer.put, stop=per_epoch):
+            meta["dropped"] += int(np.sum(batch["overflow"]))  # this process's
+            progress.scenes += batch["scenes"]  # real ones, not padding
+            state, parts = trainer.step(state, batch)
             step += 1
             pending.append((step, epoch, i, parts["loss"]))
             bar.update(1)
@@ -426,8 +513,10 @@ def _loop(cfg, trainer, state, tr, val, budgets, run, managers, writer, total, l
         meta = _flush(pending, bar, meta, progress)
         bar.close()
         epoch_done = meta["batch"] >= per_epoch
-        res = validate(trainer, state["params"], val, budgets, t.eval_max_batches)
-        b = res["model/focal"].get(selection_metric(cfg), float("inf"))
+        params = distributed.local_copy(state["params"])
+        res = validate(trainer, params, val, budgets, t.eval_max_batches)
+        # one decision for all processes, so that they all save the same checkpoints
+        b = distributed.from_primary(res["model/focal"].get(selection_metric(cfg), float("inf")))
         row = {
             "step": step,
             "epoch": epoch + 1 if epoch_done else epoch,
@@ -444,8 +533,9 @@ def _loop(cfg, trainer, state, tr, val, budgets, run, managers, writer, total, l
             meta = {**meta, "best": b, "best_step": step}
             save(best, state, meta)  # first best/, then the record of it in latest/
         save(latest, state, meta)
-        with open(log_path, "a") as fh:
-            fh.write(json.dumps(row) + "\n")
+        if primary:
+            with open(log_path, "a") as fh:
+                fh.write(json.dumps(row) + "\n")
         writer.write_scalars(step, {k: v for k, v in row.items() if k.startswith("val/")})
         writer.flush()
         log(_line(row, res))
@@ -453,7 +543,10 @@ def _loop(cfg, trainer, state, tr, val, budgets, run, managers, writer, total, l
         return {"step": step, "total_steps": total, "finished": False}
     # the temperature belongs to the parameters eval and the API load: best/'s
     best_state, _ = restore(best, jax.tree.map(ocp.utils.to_shape_dtype_struct, state))
-    final = calibrate(trainer, best_state["params"], val, budgets, run, int(best_state["step"]))
+    if not primary:  # the calibration is the primary process's to fit and write
+        return {"step": step, "total_steps": total, "finished": True}
+    params = distributed.local_copy(best_state["params"])
+    final = calibrate(trainer, params, val, budgets, run, int(best_state["step"]))
     write_json_atomic(run / FINAL_METRICS_FILE, final)
     key = selection_metric(cfg)
     before = final["uncalibrated"]["model/focal"].get(key, float("nan"))

@@ -1,0 +1,171 @@
+"""Multi-host training: two processes on localhost joined by ``jax.distributed`` (CPU
+backend, gloo collectives), one device each, in one mesh. The step over the two processes
+equals the one-device step on the same global batch; a streamed two-process run with
+orbax checkpoints stops, resumes and ends with the parameters of an uninterrupted one."""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import numpy as np
+import orbax.checkpoint as ocp
+import pytest
+
+from hgcrn_jax.checkpoints import checkpoint_managers, close, restore
+from hgcrn_jax.distributed import Cluster
+from hgcrn_jax.errors import InputError
+from hgcrn_jax.runs import dummy_batch, load_run_config, load_trained
+from hgcrn_jax.shards import process_shards
+from hgcrn_jax.training import init_state
+
+WORKER = """
+import json, sys
+from dataclasses import replace
+from pathlib import Path
+import jax, numpy as np
+from hgcrn_jax import distributed
+from hgcrn_jax.distributed import Cluster
+
+port, me, data, runs = sys.argv[1], int(sys.argv[2]), Path(sys.argv[3]), Path(sys.argv[4])
+# the three runs compile the same programs: reuse them (the test's time, not its subject)
+jax.config.update("jax_compilation_cache_dir", str(runs / "xla-cache"))
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
+jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+distributed.initialize(Cluster(f"127.0.0.1:{port}", 2, me))
+assert jax.process_count() == 2 and jax.device_count() == 2 and jax.local_device_count() == 1
+
+from hgcrn_jax.config import override, preset
+from hgcrn_jax.pipeline import full_budgets, pack, take
+from hgcrn_jax.shards import load_split
+from hgcrn_jax.training import Trainer, train
+
+cfg = override(preset("tiny"), ["model.hidden=16", "model.num_gcm_layers=1",
+                                "train.batch_size=4", "train.warmup_steps=2"])
+rows = load_split(data / "train", cfg.graph, cfg.graph_hash())
+one, two = full_budgets(rows, 4), replace(full_budgets(rows, 2), devices=2)
+t1, t2 = Trainer(cfg, 100, 1), Trainer(cfg, 100, 2)
+s2 = t2.init(pack(take(rows, np.arange(2)), two))
+host = jax.tree.map(np.asarray, distributed.local_copy(s2))
+losses, diffs = [], []
+for i in range(3):  # global batch i: scenes 4i..4i+3 (mod the split); this process packs two
+    scenes = np.arange(4 * i, 4 * i + 4) % len(rows["agent_mask"])
+    b1 = pack(take(rows, scenes), one)
+    mine = pack(take(rows, scenes[2 * me : 2 * me + 2]), two)
+    s1, p1 = t1.train_step(jax.device_put(host, jax.local_devices()[0]), b1)
+    s2, p2 = t2.step(t2.place(host), t2.put(mine))
+    a = jax.tree.leaves(distributed.local_copy(s2["params"]))
+    diffs.append(max(float(np.abs(np.asarray(x) - np.asarray(y)).max())
+                     for x, y in zip(a, jax.tree.leaves(s1["params"]))))
+    losses.append([float(p1["loss"]), float(distributed.local_copy(p2["loss"]))])
+    host = jax.tree.map(np.asarray, distributed.local_copy(s2))
+
+run_cfg = override(cfg, ["train.epochs=3", "train.max_steps=4", "train.checkpoint_every=2",
+                         "train.input=stream"])
+log = []
+assert train(run_cfg, data, runs / "resumed", log=log.append, stop_after=3)["step"] == 3
+train(run_cfg, data, runs / "resumed", log=log.append)
+train(run_cfg, data, runs / "straight", log=lambda *_: None)
+if me == 0:
+    print(json.dumps({"losses": losses, "param_diff": max(diffs), "log": log}))
+"""
+
+
+def _latest(run: Path) -> dict:
+    """The latest checkpoint's state of a run (load_trained restores the best)."""
+    cfg, budgets = load_run_config(run)
+    like = init_state(cfg, budgets, dummy_batch(cfg, budgets))
+    latest, best = checkpoint_managers(run, writable=False)
+    try:
+        return restore(latest, jax.tree.map(ocp.utils.to_shape_dtype_struct, like))[0]
+    finally:
+        close(latest, best)
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_two_processes_train_like_one_device_and_resume(tiny_processed, tmp_path):
+    env = {k: v for k, v in os.environ.items() if not k.startswith("JAX_")}
+    env = {**env, "XLA_FLAGS": "--xla_force_host_platform_device_count=1"}
+    port = str(_free_port())
+    cmd = [sys.executable, "-c", WORKER, port]
+    args = [str(tiny_processed), str(tmp_path)]
+    procs = [
+        subprocess.Popen(
+            [*cmd, str(i), *args],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            env=env,
+        )
+        for i in (0, 1)
+    ]
+    try:
+        outs = [p.communicate(timeout=600) for p in procs]
+    finally:
+        for p in procs:
+            p.kill()
+    for p, (_, err) in zip(procs, outs):
+        assert p.returncode == 0, err[-3000:]
+    res = json.loads(next(x for x in outs[0][0].splitlines() if x.startswith('{"losses"')))
+    losses = np.array(res["losses"])  # (3, 2): one device, two processes
+    np.testing.assert_allclose(losses[:, 1], losses[:, 0], rtol=1e-5)
+    assert res["param_diff"] < 1e-4  # as in test_parallel: rounding through Adam's steps
+    assert any("resumed from step 3" in line for line in res["log"])
+    # the two-process checkpoints restore in this single process, as eval loads them
+    a, b = (_latest(tmp_path / r) for r in ("resumed", "straight"))
+    assert int(a["step"]) == int(b["step"]) == 4
+    assert load_trained(tmp_path / "resumed", init_state).checkpoint["kind"] == "best"
+    diff = max(
+        float(np.abs(np.asarray(x) - np.asarray(y)).max())
+        for x, y in zip(jax.tree.leaves(a["params"]), jax.tree.leaves(b["params"]))
+    )
+    assert diff < 1e-6  # resumed mid-epoch (2 scenes per process and step: 2 steps an epoch)
+    # the primary process alone wrote the run's log: one line per validation
+    lines = (tmp_path / "resumed" / "log.jsonl").read_text().splitlines()
+    assert [json.loads(x)["step"] for x in lines] == [2, 3, 4]
+    assert json.loads((tmp_path / "resumed" / "edge_budgets.json").read_text())["devices"] == 2
+    # the other process printed nothing (gloo itself says it connected)
+    assert [x for x in outs[1][0].splitlines() if not x.startswith("[Gloo]")] == []
+
+
+def test_cluster_from_flags_and_environment():
+    env = {"JAX_COORDINATOR_ADDRESS": "h0:1234", "JAX_NUM_PROCESSES": "4", "JAX_PROCESS_ID": "3"}
+    assert Cluster.from_args(env=env) == Cluster("h0:1234", 4, 3)
+    assert Cluster.from_args("h1:99", 2, 0, env=env) == Cluster("h1:99", 2, 0)  # flags first
+    assert not Cluster.from_args(env={}).distributed
+    assert Cluster.from_args("auto", env={}).coordinator == "auto"
+    with pytest.raises(InputError, match="--num-processes"):
+        Cluster.from_args("h0:1", env={})
+    with pytest.raises(InputError, match="not in 0..1"):
+        Cluster.from_args("h0:1", 2, 2, env={})
+    with pytest.raises(InputError, match="JAX_NUM_PROCESSES"):
+        Cluster.from_args(env={"JAX_COORDINATOR_ADDRESS": "h:1", "JAX_NUM_PROCESSES": "x"})
+    with pytest.raises(InputError, match="coordinator"):
+        Cluster.from_args(None, 2, 0, env={})
+
+
+def test_process_shards_are_disjoint_and_cover_the_split():
+    names = [f"shard_{i:05d}.npz" for i in range(7)]
+    parts = [process_shards(names, i, 3) for i in range(3)]
+    assert sorted(sum(parts, [])) == names
+    assert all(not set(a) & set(b) for a in parts for b in parts if a is not b)
+    assert process_shards(names) == names
+
+
+def test_train_cli_refuses_half_a_cluster(tmp_path, capsys):
+    from hgcrn_jax.train import main
+
+    rc = main(["--data", str(tmp_path), "--coordinator", "h0:1", "--num-processes", "2"])
+    assert rc == 2
+    assert "--process-id" in capsys.readouterr().err
+    assert not Path(tmp_path / "runs").exists()
