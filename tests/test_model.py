@@ -867,3 +867,28 @@ def test_switches_a_variant_would_ignore_are_refused():
         override(SMALL, ["model.num_gcm_layers=0", "model.gate=max"])
     with pytest.raises(ValueError, match="num_gcm_layers=0 has no GCM"):
         override(SMALL, ["model.num_gcm_layers=0", "model.dynamic=false"])
+
+
+def test_a_bfloat16_step_runs_and_keeps_the_float32_loss(trainer_and_data):
+    """model.dtype=bfloat16: the same parameters give a loss within 3% of float32's on a
+    fixed batch (stated tolerance: bf16 keeps 8 bits of mantissa, the encoder's rounding
+    moves the forecast by centimetres), the matmuls of the step are bf16, and parameters,
+    optimizer state and the outputs stay float32."""
+    from hgcrn_jax.config import override
+    from hgcrn_jax.training import Trainer
+
+    trainer, data, budgets = trainer_and_data
+    batch = _batch(data, budgets)
+    half = Trainer(override(SMALL, ["model.dtype=bfloat16"]), 100)
+    state = trainer.init(batch)
+    s16 = jax.tree.map(jnp.array, state)
+    _, p32 = trainer.train_step(jax.tree.map(jnp.array, state), batch)
+    s16, p16 = half.train_step(s16, batch)
+    l32, l16 = float(p32["loss"]), float(p16["loss"])
+    assert np.isfinite(l16) and abs(l16 - l32) < 0.03 * abs(l32), (l16, l32)
+    assert {x.dtype for x in jax.tree.leaves(s16["params"])} == {jnp.dtype("float32")}
+    assert {x.dtype for x in jax.tree.leaves(s16["opt_state"]) if x.ndim} == {jnp.dtype("float32")}
+    traj, scores = half.predict(s16["params"], batch)
+    assert traj.dtype == scores.dtype == jnp.float32
+    hlo = half.train_step.lower(s16, batch).as_text()
+    assert "bf16" in hlo and "dot_general" in hlo

@@ -76,6 +76,7 @@ class GraphConfig:
 CHOICES: dict[str, tuple[str, ...]] = {
     "model.norm": ("nodes", "all", "none"),
     "model.top_mode": ("expected_error", "probability"),
+    "model.dtype": ("float32", "bfloat16"),
     "train.score_loss": ("max_margin", "cross_entropy"),
     "train.loss_agents": ("dynamic", "all"),
     "train.input": ("memory", "stream"),
@@ -140,6 +141,9 @@ class ModelConfig:
     # (a minimum-Bayes-risk choice), or probability, the most probable one (the paper's);
     # an inference-time choice (evaluation.rank_top_mode), training is the same for both
     top_mode: str = "expected_error"
+    # compute dtype of the encoder (model.precision): bfloat16 runs its matmuls and
+    # activations in bf16; parameters, optimizer state, decoder and loss stay float32
+    dtype: str = "float32"
 
     def __post_init__(self) -> None:
         _check_choices("model", self)

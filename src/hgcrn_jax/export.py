@@ -47,19 +47,20 @@ def export(run: Path, out: Path, platforms: tuple[str, ...] = PLATFORMS) -> dict
     returns its artifact.json."""
     from hgcrn_jax.inference import load_model
     from hgcrn_jax.model.hgcrn import HGCRN
+    from hgcrn_jax.model.precision import forward
 
     if not Path(run).is_dir():
         raise MissingFileError(run, "run directory does not exist")
     check_output_file(out)
     m = load_model(Path(run))
-    module = HGCRN(m.cfg.model, m.cfg.graph)
+    apply = forward(HGCRN(m.cfg.model, m.cfg.graph), m.cfg.model.dtype)
     flat = flatten(m.params)
     treedef = jax.tree.structure(m.params)
     names = list(flat)  # the order of jax.tree leaves, which flatten walks
 
     def forecast(flat_params: dict, inputs: dict):
         params = jax.tree.unflatten(treedef, [flat_params[k] for k in names])
-        return module.apply(params, inputs)
+        return apply(params, inputs)
 
     buckets = m.buckets or (full_budgets(schema.empty_rows(m.cfg.graph, 1), 1),)
     programs = []

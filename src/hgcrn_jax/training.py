@@ -44,6 +44,7 @@ from hgcrn_jax.losses import across_devices
 from hgcrn_jax.metric_writers import MetricWriter, NullWriter, create_writer
 from hgcrn_jax.model import registry
 from hgcrn_jax.model.hgcrn import HGCRN
+from hgcrn_jax.model.precision import forward
 from hgcrn_jax.pipeline import (
     EdgeBudgets,
     fit_buckets,
@@ -109,7 +110,8 @@ class Trainer:
                 out_shardings=(self.replicated, self.replicated),
                 donate_argnums=(0,),
             )
-        self._apply = jax.jit(self.model.apply)
+        self.forward = forward(self.model, self.cfg.model.dtype)  # (params, inputs) -> out
+        self._apply = jax.jit(self.forward)
 
     def predict(self, params, batch: dict[str, np.ndarray]):
         """Forecasts and scores of a packed batch; the labels never reach the model."""
@@ -118,7 +120,10 @@ class Trainer:
     def init(self, batch: dict[str, np.ndarray]) -> dict[str, Any]:
         """A fresh state from one device's packed batch (replicated over the devices)."""
         key = jax.random.key(self.cfg.train.seed)
-        params = jax.jit(self.model.init)(key, schema.model_inputs(batch))
+        # the parameters of the float32 twin: the same tree, initialised where every
+        # layer sees float32 (in bf16 the layers' carries would change dtype mid-scan)
+        twin = HGCRN(replace(self.cfg.model, dtype="float32"), self.cfg.graph)
+        params = jax.jit(twin.init)(key, schema.model_inputs(batch))
         state = {
             "params": params,
             "opt_state": self.tx.init(params),
@@ -163,7 +168,7 @@ class Trainer:
         inputs = schema.model_inputs(batch)
 
         def f(p):
-            traj, scores = self.model.apply(p, inputs)
+            traj, scores = self.forward(p, inputs)
             return self.loss(traj, scores, batch, self.cfg.train, self.cfg.graph.lane_radius)
 
         (_, parts), grads = jax.value_and_grad(f, has_aux=True)(state["params"])
@@ -180,7 +185,7 @@ class Trainer:
         t, radius = self.cfg.train, self.cfg.graph.lane_radius
 
         def f(p):
-            traj, scores = jax.vmap(self.model.apply, in_axes=(None, 0))(p, inputs)
+            traj, scores = jax.vmap(self.forward, in_axes=(None, 0))(p, inputs)
             totals, parts = jax.vmap(lambda a, b, c: self.loss(a, b, c, t, radius))(
                 traj, scores, batch
             )

@@ -27,6 +27,7 @@ from hgcrn_jax.config import GraphConfig, ModelConfig
 from hgcrn_jax.model import registry
 from hgcrn_jax.model.graph_batch import Edges, GraphBatch, make_graph_batch
 from hgcrn_jax.model.hetero_conv import relation_edges
+from hgcrn_jax.model.precision import cast_floats
 
 Gate = Callable[[jax.Array, jax.Array], jax.Array]
 
@@ -92,7 +93,10 @@ class HGCRN(nn.Module):
     def __call__(self, batch: dict[str, jax.Array]) -> tuple[jax.Array, jax.Array]:
         cfg = self.cfg
         conv, gate, gcm = self.part("conv"), self.part("gate"), self.part("gcm")
-        g: GraphBatch = make_graph_batch(batch)
+        g32: GraphBatch = make_graph_batch(batch)
+        # the encoder computes in the compute dtype (model.precision); the decoder reads
+        # the agents' states and positions in float32
+        g: GraphBatch = cast_floats(g32, cfg.dtype)
         B, P, A = batch["agent_valid"].shape
         d = cfg.hidden
 
@@ -144,6 +148,7 @@ class HGCRN(nn.Module):
         self.sow("intermediates", "agent_states", states)
 
         decoder = self.part("decoder")(d, cfg.num_modes, self.graph.num_future, name="decoder")
-        traj, scores = decoder(h_a, g.agent_state[-1])  # (N_a, K, F, 2) metres, scene frame
+        h_a = h_a.astype(jnp.promote_types(h_a.dtype, jnp.float32))
+        traj, scores = decoder(h_a, g32.agent_state[-1])  # (N_a, K, F, 2) metres, scene frame
         K, F = cfg.num_modes, self.graph.num_future
         return traj.reshape(B, A, K, F, 2), scores.reshape(B, A, K)

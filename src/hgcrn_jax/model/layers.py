@@ -46,7 +46,7 @@ class MLP(nn.Module):
                 y = nn.Dense(f, name=f"Dense_{i}")(y)
             if i + 1 < len(self.features) or self.final_act:
                 if self.norm:
-                    y = nn.LayerNorm(name=f"LayerNorm_{i}")(y)
+                    y = nn.LayerNorm(dtype=y.dtype, name=f"LayerNorm_{i}")(y)
                 y = nn.relu(y)
         return y
 
@@ -58,4 +58,6 @@ class Norm(nn.Module):
 
     @nn.compact
     def __call__(self, x: Array) -> Array:
-        return nn.LayerNorm(name="LayerNorm_0")(x) if self.enabled else x
+        # the output keeps the input's dtype (Flax would promote it to the float32 of its
+        # statistics); the statistics themselves are float32
+        return nn.LayerNorm(dtype=x.dtype, name="LayerNorm_0")(x) if self.enabled else x

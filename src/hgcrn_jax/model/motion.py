@@ -63,7 +63,7 @@ class MotionEncoder(nn.Module):
     ) -> jax.Array:
         """state (P, N, 6), agent_type (N,), disp (P, N, TAU*3), valid (P, N) -> (P, N, d)."""
         d = self.hidden
-        onehot = jax.nn.one_hot(agent_type, len(OBJECT_TYPES))
+        onehot = jax.nn.one_hot(agent_type, len(OBJECT_TYPES), dtype=state.dtype)
         onehot = jnp.broadcast_to(onehot, state.shape[:2] + onehot.shape[-1:])
         v = valid[..., None].astype(state.dtype)
         parts = [state, onehot]

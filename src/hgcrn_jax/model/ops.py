@@ -58,6 +58,8 @@ _segment_max.defvjp(_segment_max_fwd, _segment_max_bwd)
 def segment_mean(data: jax.Array, seg: jax.Array, mask: jax.Array, num: int) -> jax.Array:
     """Mean over edges into each segment; 0 for a segment with no edge."""
     seg = jnp.where(mask, seg, num)
-    total = jax.ops.segment_sum(data * mask[:, None], seg, num_segments=num)
-    count = jax.ops.segment_sum(mask.astype(data.dtype), seg, num_segments=num)
-    return total / jnp.maximum(count, 1.0)[:, None]
+    # summed in float32 whatever the compute dtype (bf16 sums of many edges lose digits)
+    acc = jnp.promote_types(data.dtype, jnp.float32)
+    total = jax.ops.segment_sum((data * mask[:, None]).astype(acc), seg, num_segments=num)
+    count = jax.ops.segment_sum(mask.astype(acc), seg, num_segments=num)
+    return (total / jnp.maximum(count, 1.0)[:, None]).astype(data.dtype)
