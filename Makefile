@@ -88,6 +88,7 @@ bench: bench-preprocess $(PROC)/tiny/test/manifest.json
 	$(BIN)/python -m experiments.bench_input --data $(PROC)/tiny
 	$(BIN)/python -m experiments.bench_devices --data $(PROC)/tiny
 	$(BIN)/python -m experiments.bench_memory --data $(PROC)/tiny
+	$(BIN)/python -m experiments.bench_dtype --data $(PROC)/tiny
 	$(BIN)/python -m experiments.bench_export
 	$(BIN)/python -m experiments.bench_buckets --data $(PROC)/tiny/val
 	$(BIN)/python -m experiments.bench_av1_map

@@ -74,3 +74,13 @@ def test_eval_without_a_checkpoint_uses_the_shipped_model(
     )
     m, cv = res["metrics"]["model/focal"], res["metrics"]["constant_velocity/focal"]
     assert m["count"] == 1 and m["minFDE@6"] < cv["minFDE@6"]
+    assert res["top_mode"] == "expected_error"
+    # the paper's ranking, the same modes: only the top one can differ
+    out = tmp_path / "probability.json"
+    assert (
+        ev.main(["--data", str(av2_sample_dir), "--top-mode", "probability", "--out", str(out)])
+        == 0
+    )
+    p = json.loads(out.read_text())
+    assert p["top_mode"] == "probability"
+    assert p["metrics"]["model/focal"]["minFDE@6"] == m["minFDE@6"]

@@ -21,6 +21,7 @@ from pathlib import Path
 
 from hgcrn_jax import pretrained
 from hgcrn_jax.checkpoints import quiet_checkpoint_logs
+from hgcrn_jax.config import CHOICES
 from hgcrn_jax.errors import MissingFileError, UserError
 from hgcrn_jax.fsutil import check_output_file, ensure_dir, write_json_atomic
 from hgcrn_jax.inference import evaluate
@@ -69,6 +70,13 @@ def main(argv: list[str] | None = None) -> int:
         choices=("endpoints", "trajectories"),
         default="endpoints",
         help="what --ensemble clusters with k-means (endpoints)",
+    )
+    ap.add_argument(
+        "--top-mode",
+        choices=CHOICES["model.top_mode"],
+        default=None,
+        help="which mode gets the top probability, overriding the run's model.top_mode: "
+        "expected_error (least expected endpoint error) or probability (the most probable)",
     )
     ap.add_argument(
         "--data",
@@ -136,6 +144,7 @@ def main(argv: list[str] | None = None) -> int:
             args.max_plots,
             ensemble=args.ensemble,
             cluster_mode=args.cluster,
+            top_mode=args.top_mode,
         )
         write_json_atomic(out, res)
     except UserError as err:

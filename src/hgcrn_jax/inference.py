@@ -83,10 +83,11 @@ def evaluate(
     log=lambda msg: print(msg, file=sys.stderr),
     ensemble: list[Path] | None = None,
     cluster_mode: str = "endpoints",
+    top_mode: str | None = None,
 ) -> dict:
     """Score a run (or, with ``ensemble``, the self-ensemble of several runs) on a split;
     optionally write a submission and figures. Outputs are checked for writability
-    before any prediction is made."""
+    before any prediction is made. ``top_mode`` overrides the run's ``model.top_mode``."""
     if submission is not None:
         check_output_file(submission)
     if plot_dir is not None:
@@ -103,6 +104,7 @@ def evaluate(
         return cache[cfg.graph_hash()]
 
     cfg = models[0].cfg
+    top_mode = top_mode or cfg.model.top_mode
     data, skipped, raw = data_for(cfg)
     n = len(data["agent_mask"])
     if len(models) == 1:
@@ -110,12 +112,12 @@ def evaluate(
         bar = tqdm(total=n, desc="predict", unit="scen", file=sys.stderr, disable=None)
         traj, scores = predict_split(model.predict, model.params, data, model.budgets, progress=bar)
         bar.close()
-        probs = probabilities(traj, scores, model.temperature, cfg.model.top_mode)
+        probs = probabilities(traj, scores, model.temperature, top_mode)
     else:  # members as they score; the top mode is chosen among the cluster centres
         m_traj, m_probs, _ = predict_members(models, lambda c: data_for(c)[0])
         keep = data["agent_mask"] & data["agent_valid"][:, -1]
         traj, probs = combine(m_traj, m_probs, keep, cluster_mode)
-        probs = rank_top_mode(traj, probs, cfg.model.top_mode)
+        probs = rank_top_mode(traj, probs, top_mode)
     cut = truncation(data)
     if cut["scenes"]:
         log(
@@ -135,6 +137,7 @@ def evaluate(
         "skipped": skipped,
         "preset": cfg.preset,
         "softmax_temperature": models[0].temperature,
+        "top_mode": top_mode,
         "truncation": cut,
         "metrics": score(data, traj, probs, cfg.graph.lane_radius),
     }
