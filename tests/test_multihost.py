@@ -169,3 +169,32 @@ def test_train_cli_refuses_half_a_cluster(tmp_path, capsys):
     assert rc == 2
     assert "--process-id" in capsys.readouterr().err
     assert not Path(tmp_path / "runs").exists()
+
+
+@pytest.mark.parametrize("mode", ["memory", "stream"])
+def test_every_process_takes_the_same_steps_over_its_own_shards(tiny_processed, mode):
+    from conftest import SMALL
+
+    from hgcrn_jax.config import override
+    from hgcrn_jax.pipeline import fit_edge_budgets
+    from hgcrn_jax.training import TrainData
+
+    cfg = override(SMALL, [f"train.input={mode}"])
+    split = tiny_processed / "train"
+    parts = [TrainData.open(split, cfg, i, 2) for i in (0, 1)]
+    steps = {p.per_epoch(2) for p in parts}
+    assert len(steps) == 1  # the same on both: the fewest either's shards fill
+    n = steps.pop()
+    assert n == min(p.num_scenarios for p in parts) // 2 and n > 0
+    budgets = fit_edge_budgets(parts[0].fit_sample(), 2)
+    ids = []
+    for p in parts:
+        got = list(p.batches(budgets, 0, 0, stop=n))
+        assert [i for i, _ in got] == list(range(n))
+        # a scene by its focal agent's future (the scenario ids stay on the host)
+        ids.append({b["target"][j, 0].tobytes() for _, b in got for j in range(2)})
+    assert not ids[0] & ids[1]  # each scene on one process only
+    # the budgets are fitted on the same scenes whichever process fits them
+    np.testing.assert_array_equal(
+        parts[0].fit_sample()["scenario_id"], parts[1].fit_sample()["scenario_id"]
+    )
