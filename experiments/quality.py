@@ -78,6 +78,7 @@ def _rows() -> dict[str, tuple[str, list[str], str]]:
 
 ROWS: dict[str, tuple[str, list[str], str]] = _rows()
 METRICS = METRIC_COLUMNS
+PAIRED = "ranked_by_probability"  # a row's runs scored again with model.top_mode=probability
 TRUST = ("offroad_endpoints", "backwards_modes")
 
 
@@ -104,6 +105,14 @@ def run_one(name: str, seed: int, data: Path, runs: Path, log, real: Path | None
     if real is not None and (stale or "real" not in res):
         res["real"] = evaluate(run, real, log=quiet)["metrics"]
         stale = True
+    if cfg.model.top_mode != "probability" and (stale or PAIRED not in res):
+        # the same network with the paper's ranking: a paired before/after of the top mode
+        where = {"val": data / "val", "test": data / "test", **({"real": real} if real else {})}
+        res[PAIRED] = {
+            k: evaluate(run, v, log=quiet, top_mode="probability")["metrics"]
+            for k, v in where.items()
+        }
+        stale = True
     if stale:
         write_json_atomic(done, res)
     return res
@@ -125,16 +134,22 @@ def table(results: dict[str, list[dict]], split: str) -> str:
         + " |"
     )
     lines = [head, "|---" * (len(cols) + len(ratios) + 3) + "|"]
+    entries = []
     for name, rs in results.items():
+        entries.append((name, ROWS[name][2], [r[split] for r in rs]))
+        paired = [r[PAIRED][split] for r in rs if split in r.get(PAIRED, {})]
+        if paired:
+            entries.append((f"{name}, ranked by probability", "the same runs, before", paired))
+    for name, what, rs in entries:
         if not rs:
             continue
-        m = [r[split]["model/focal"] for r in rs]
-        cv = [r[split]["constant_velocity/focal"] for r in rs]
+        m = [r["model/focal"] for r in rs]
+        cv = [r["constant_velocity/focal"] for r in rs]
         cells = [_mean_std([x.get(c, np.nan) for x in m]) for c in cols]
         # CV's minFDE@6 is its minFDE@1 (one mode), so each ratio is to CV's value of it
         ratio = [_mean_std([a[c] / b[c] for a, b in zip(m, cv)]) for c in ratios]
         lines.append(
-            f"| {name} | {ROWS[name][2]} | {len(rs)} | "
+            f"| {name} | {what} | {len(rs)} | "
             + " | ".join(cells)
             + " | "
             + " | ".join(ratio)
