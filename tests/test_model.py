@@ -890,5 +890,8 @@ def test_a_bfloat16_step_runs_and_keeps_the_float32_loss(trainer_and_data):
     assert {x.dtype for x in jax.tree.leaves(s16["opt_state"]) if x.ndim} == {jnp.dtype("float32")}
     traj, scores = half.predict(s16["params"], batch)
     assert traj.dtype == scores.dtype == jnp.float32
-    hlo = half.train_step.lower(s16, batch).as_text()
-    assert "bf16" in hlo and "dot_general" in hlo
+    dots = [
+        x for x in half.train_step.lower(s16, batch).as_text().splitlines() if "dot_general" in x
+    ]
+    # the encoder's matmuls (most of them) in bf16; the decoder's stay float32
+    assert sum("xbf16>" in x for x in dots) > len(dots) / 2, len(dots)

@@ -39,14 +39,7 @@ import numpy as np
 from hgcrn_jax.config import GraphConfig
 from hgcrn_jax.errors import CorruptFileError
 from hgcrn_jax.pipeline import EdgeBudgets, pack_batch
-from hgcrn_jax.shards import (
-    MANIFEST,
-    check_manifest,
-    process_shards,
-    read_manifest,
-    read_record,
-    read_shard,
-)
+from hgcrn_jax.shards import checked_shards, read_record, read_shard
 
 
 @dataclass(frozen=True)
@@ -68,15 +61,13 @@ class ShardSource:
         process_count: int = 1,
     ) -> ShardSource:
         split_dir = Path(split_dir)
-        manifest = read_manifest(split_dir)
-        check_manifest(manifest, cfg, graph_hash, str(split_dir / MANIFEST))
-        sums = manifest.get("checksums", {})
-        names = process_shards(manifest["shards"], process_index, process_count)
+        sums = checked_shards(split_dir, cfg, graph_hash, process_index, process_count)
+        names = list(sums)
         counts = []
         for n in names:
             rec = read_record(split_dir / n)
-            if rec is None or n not in sums:
-                raise CorruptFileError(split_dir / n, "shard without record or checksum")
+            if rec is None:
+                raise CorruptFileError(split_dir / n, "shard without record")
             counts.append(len(rec["scenario_ids"]))
         return ShardSource(
             split_dir, cfg, tuple(names), tuple(counts), tuple(sums[n] for n in names)

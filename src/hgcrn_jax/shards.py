@@ -134,6 +134,29 @@ def process_shards(names: list[str], process_index: int = 0, process_count: int 
     return list(names)[process_index::process_count]
 
 
+def checked_shards(
+    split_dir: Path,
+    cfg: GraphConfig,
+    graph_hash: str,
+    process_index: int = 0,
+    process_count: int = 1,
+) -> dict[str, str]:
+    """{shard name: checksum} of this process's shards (``process_shards``), in manifest
+    order, after the manifest is checked against ``cfg``; a shard without a checksum is
+    an error (every manifest of this schema lists one per shard)."""
+    split_dir = Path(split_dir)
+    manifest = read_manifest(split_dir)
+    check_manifest(manifest, cfg, graph_hash, str(split_dir / MANIFEST))
+    sums = manifest.get("checksums", {})
+    names = process_shards(manifest["shards"], process_index, process_count)
+    missing = [s for s in names if s not in sums]
+    if missing:
+        raise CorruptFileError(
+            split_dir / MANIFEST, f"no checksum of {missing[0]}: preprocess again"
+        )
+    return {n: sums[n] for n in names}
+
+
 def load_split(
     split_dir: Path,
     cfg: GraphConfig,
@@ -144,16 +167,8 @@ def load_split(
     """All shards of a split (of this process's subset, ``process_shards``) concatenated
     (scenario axis first), each verified against the manifest's checksum and the schema."""
     split_dir = Path(split_dir)
-    manifest = read_manifest(split_dir)
-    check_manifest(manifest, cfg, graph_hash, str(split_dir / MANIFEST))
-    sums = manifest.get("checksums", {})
-    names = process_shards(manifest["shards"], process_index, process_count)
-    missing = [s for s in names if s not in sums]
-    if missing:  # every manifest of this schema lists one per shard
-        raise CorruptFileError(
-            split_dir / MANIFEST, f"no checksum of {missing[0]}: preprocess again"
-        )
-    parts = [read_shard(split_dir / s, cfg, sums[s]) for s in names]
+    shards = checked_shards(split_dir, cfg, graph_hash, process_index, process_count)
+    parts = [read_shard(split_dir / n, cfg, c) for n, c in shards.items()]
     parts = [p for p in parts if len(p["scenario_id"])]
     if not parts:
         return schema.stack([], cfg)

@@ -420,13 +420,20 @@ def train(
     if t.max_steps:
         total = min(total, t.max_steps)
 
+    sample: list[dict[str, np.ndarray]] = []  # read at most once, and only if needed
+
+    def fit_sample() -> dict[str, np.ndarray]:
+        if not sample:
+            sample.append(tr.fit_sample())
+        return sample[0]
+
     def fit() -> EdgeBudgets:
-        return replace(fit_edge_budgets(tr.fit_sample(), t.batch_size // devices), devices=devices)
+        return replace(fit_edge_budgets(fit_sample(), t.batch_size // devices), devices=devices)
 
     if primary:  # the others read what it wrote (or what was there)
         budgets = prepare_run(run, cfg, fit)
         if not (run / BUCKETS_FILE).is_file():  # batch-1 inference shapes, fitted once
-            write_buckets(run, fit_buckets(tr.fit_sample()))
+            write_buckets(run, fit_buckets(fit_sample()))
     distributed.barrier("run directory prepared")
     if not primary:
         budgets = prepare_run(run, cfg, fit)
