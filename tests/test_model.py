@@ -21,8 +21,8 @@ from conftest import SMALL
 from hgcrn_jax.config import override, preset
 from hgcrn_jax.model.graph_batch import Edges
 from hgcrn_jax.model.hetero_conv import HeteroConv, relation_edges
-from hgcrn_jax.model.layers import PartsDense
-from hgcrn_jax.model.ops import segment_max
+from hgcrn_jax.model.layers import Gathered, PartsDense
+from hgcrn_jax.model.ops import gather, segment_max
 
 ROOT = Path(__file__).resolve().parents[1]
 D = 4
@@ -99,6 +99,27 @@ def test_parts_dense_is_dense_on_the_concatenation():
     p = jax.tree.map(lambda a: a + 0.5, p)  # a non-zero bias too
     want = nn.Dense(3).apply(p, jnp.concatenate(parts, -1))
     np.testing.assert_allclose(mod.apply(p, *parts), want, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize(
+    "idx",
+    [[3, 0, 6, 6, 7, 1], [3, 0, 6, 6, 7, 1, 2, 2, 5]],  # fewer / more edges than the 7 nodes
+    ids=["gather-first", "project-first"],
+)
+def test_a_gathered_part_gives_the_values_of_gathering_first(idx):
+    rng = np.random.default_rng(6)
+    nodes = jnp.asarray(rng.normal(size=(7, 8)), jnp.float32)
+    idx = jnp.asarray(idx, jnp.int32)  # 7: padding, reads zeros
+    other = jnp.asarray(rng.normal(size=(len(idx), 2)), jnp.float32)
+    mod = PartsDense(5)
+    p = mod.init(jax.random.key(0), gather(nodes, idx), other)
+    p = jax.tree.map(lambda a: a + 0.25, p)
+    want = mod.apply(p, gather(nodes, idx), other)
+    got = mod.apply(p, Gathered(nodes, idx), other)
+    np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-6)
+    # the padding edge gets only the other part and the bias
+    k, b = p["params"]["kernel"], p["params"]["bias"]
+    np.testing.assert_allclose(got[4], other[4] @ k[8:] + b, rtol=1e-6, atol=1e-6)
 
 
 def test_operator_matches_the_paper_equations_in_numpy():

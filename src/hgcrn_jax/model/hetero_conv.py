@@ -29,7 +29,7 @@ import jax
 import jax.numpy as jnp
 
 from hgcrn_jax.model.graph_batch import Edges
-from hgcrn_jax.model.layers import MLP, Norm, PartsDense
+from hgcrn_jax.model.layers import MLP, Gathered, Norm, PartsDense
 from hgcrn_jax.model.ops import gather, segment_max
 
 AGENT, LANE = 0, 1
@@ -90,7 +90,9 @@ class HeteroConv(nn.Module):
             qi, hj = gather(qh[zt], e.tgt), gather(h[zs], e.src)  # (E, d)
             dc = gather(c[zt], e.tgt) - gather(c[zs], e.src)  # (E, 2)
             rel = nn.relu(psi_norm(psi(qi * hj, dc)))  # psi((Q h_i) * h_j, c_i - c_j)
-            m = f(hj, rel)  # f(h_j || rel)
+            # f(h_j || rel): f's first layer projects h_j on the source nodes and gathers
+            # the projections where there are fewer nodes than edges (layers.Gathered)
+            m = f(Gathered(h[zs], e.src), rel)
             msg[zt] = msg[zt] + segment_max(m, e.tgt, e.mask, h[zt].shape[0])
         out = []
         for z in (AGENT, LANE):
@@ -146,7 +148,7 @@ class HomoConv(nn.Module):
         hj = gather(x, e.src)
         dc = gather(cc, e.tgt) - gather(cc, e.src)
         rel = nn.relu(Norm(on_edges, name="psi_norm")(PartsDense(d, name="psi")(qi * hj, dc)))
-        m = MLP((d, d), norm=on_edges, name="f")(hj, rel)
+        m = MLP((d, d), norm=on_edges, name="f")(Gathered(x, e.src), rel)
         msg = segment_max(m, e.tgt, e.mask, x.shape[0])
         nu = nn.relu(Norm(on_edges, name="nu_norm")(nn.Dense(d, name="nu")(x)))
         upd = Norm(on_nodes, name="w_norm")(PartsDense(d, name="w")(nu, nn.relu(msg)))

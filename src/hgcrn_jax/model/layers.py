@@ -4,27 +4,52 @@ that never builds the concatenation."""
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import NamedTuple
 
 import flax.linen as nn
 import jax
 
+from hgcrn_jax.model.ops import gather
+
 Array = jax.Array
+
+
+class Gathered(NamedTuple):
+    """The part ``gather(nodes, idx)`` (E, w), given as its node rows (N, w) and the
+    edges' indices (E,), so that a layer reading it can project whichever is shorter:
+    with fewer nodes than edges it projects the N rows and gathers the projections
+    (the same values, bit for bit: each output row is the same dot products)."""
+
+    nodes: Array  # (N, w)
+    idx: Array  # (E,); out-of-range (padding) rows read zeros, before and after projection
+
+
+Part = Array | Gathered
 
 
 class PartsDense(nn.Module):
     """``Dense(features)(concatenate(parts, -1))`` without the concatenation: one kernel
-    of shape (sum of widths, features), as Dense would hold, applied part by part."""
+    of shape (sum of widths, features), as Dense would hold, applied part by part. A
+    ``Gathered`` part is projected before it is gathered when it has fewer node rows than
+    edges (agents as sources: 4096 rows against 14-26 thousand edges at the av2 preset's
+    batch 32), after it otherwise."""
 
     features: int
 
     @nn.compact
-    def __call__(self, *parts: Array) -> Array:
-        widths = [p.shape[-1] for p in parts]
+    def __call__(self, *parts: Part) -> Array:
+        widths = [(p.nodes if isinstance(p, Gathered) else p).shape[-1] for p in parts]
         kernel = self.param("kernel", nn.initializers.lecun_normal(), (sum(widths), self.features))
         y = self.param("bias", nn.initializers.zeros, (self.features,))
         start = 0
         for p, w in zip(parts, widths):
-            y = y + p @ kernel[start : start + w]
+            k = kernel[start : start + w]
+            if not isinstance(p, Gathered):
+                y = y + p @ k
+            elif p.nodes.shape[0] < p.idx.shape[0]:
+                y = y + gather(p.nodes @ k, p.idx)
+            else:
+                y = y + gather(p.nodes, p.idx) @ k
             start += w
         return y
 
@@ -39,7 +64,7 @@ class MLP(nn.Module):
     norm: bool = False
 
     @nn.compact
-    def __call__(self, *x: Array) -> Array:
+    def __call__(self, *x: Part) -> Array:
         y = PartsDense(self.features[0], name="Dense_0")(*x)
         for i, f in enumerate(self.features):
             if i > 0:
