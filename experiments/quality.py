@@ -178,16 +178,18 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--fresh",
         action="store_true",
-        help="ignore the results already in --out's JSON (by default a (row, seed) "
-        "recorded there is kept, not trained again, and rows not asked for stay)",
+        help="ignore the results already in --out's JSON (by default every (row, seed) "
+        "recorded there is kept and not trained again, asked for or not)",
     )
     args = ap.parse_args(argv)
     stored = args.out.with_suffix(".json")
     kept = json.loads(stored.read_text()) if stored.is_file() and not args.fresh else {}
     results: dict[str, list[dict]] = {}
     for name in ROWS:
-        results[name] = [] if name in args.rows else list(kept.get(name, []))
-        for seed in args.seeds if name in args.rows else []:
+        seeds = args.seeds if name in args.rows else []
+        # what was measured stays, asked for or not (only --fresh drops it)
+        results[name] = [r for r in kept.get(name, []) if r.get("seed") not in seeds]
+        for seed in seeds:
             done = args.runs / f"{name}-s{seed}" / "eval_quality.json"
             old = next((r for r in kept.get(name, []) if r.get("seed") == seed), None)
             if old is not None and not done.is_file():
@@ -203,10 +205,12 @@ def main(argv: list[str] | None = None) -> int:
                     name, seed, args.data, args.runs, lambda m: print(m, file=sys.stderr), args.real
                 )
             )
+        results[name].sort(key=lambda r: r.get("seed", 0))
+    measured = sorted({r["seed"] for rs in results.values() for r in rs})
     md = [
         "# Forecast quality, recipe by recipe",
         "",
-        f"`python -m experiments.quality --seeds {' '.join(map(str, args.seeds))}"
+        f"`python -m experiments.quality --seeds {' '.join(map(str, measured))}"
         + (f" --real {args.real}`" if args.real else "`")
         + ": each row adds one change to the row before it (the tiny preset, 8 epochs, "
         "the embedded data), trained once per seed. Focal agents; constant velocity (CV) "
