@@ -91,6 +91,7 @@ bench: bench-preprocess $(PROC)/tiny/test/manifest.json
 	$(BIN)/python -m experiments.bench_dtype --data $(PROC)/tiny
 	$(BIN)/python -m experiments.bench_export
 	$(BIN)/python -m experiments.bench_buckets --data $(PROC)/tiny/val
+	$(BIN)/python -m experiments.bench_batch1 --fit $(DATA)/train
 	$(BIN)/python -m experiments.bench_av1_map
 
 clean:

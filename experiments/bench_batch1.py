@@ -1,0 +1,120 @@
+"""Batch-1 forecast latency of a preset on raw scenes, and where it goes: the same scene
+packed to the full per-scenario budgets, to the padding bucket it falls in (buckets
+fitted on a training split, as training fits them) and to its own sizes (the least any
+padding can give), with each program's matmul FLOPs and the time those FLOPs take at
+this machine's measured matmul rate (a lower bound of the latency). Random parameters:
+the latency does not depend on their values.
+
+    python -m experiments.bench_batch1 [--preset av2] [--scenes ../shared/data/av2]
+        [--fit data/sim/train] [--fit-scenes 300] [--reps 10] [--rounds 5]
+
+The three packings are timed in turns (the order alternating) in one process; a round
+is the median of ``reps`` forecasts, the table gives the median over rounds.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from experiments.bench_model import jaxpr_flops, matmul_rate
+from experiments.report import write
+from hgcrn_jax import schema
+from hgcrn_jax.config import preset
+from hgcrn_jax.graph.build import build_graph
+from hgcrn_jax.io.formats import list_any, read_any
+from hgcrn_jax.model.hgcrn import HGCRN
+from hgcrn_jax.pipeline import fit_buckets, fit_edge_budgets, full_budgets, pack, pick_bucket
+
+
+def graphs(root: Path, cfg, limit: int) -> dict[str, np.ndarray]:
+    rows = [build_graph(*read_any(d), cfg.graph)[0] for d in list_any(root)[:limit]]
+    if not rows:
+        raise SystemExit(f"{root}: no scenario found")
+    return schema.stack(rows, cfg.graph)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--preset", default="av2")
+    ap.add_argument("--scenes", type=Path, default=Path("../shared/data/av2"))
+    ap.add_argument("--fit", type=Path, default=Path("data/sim/train"))
+    ap.add_argument("--fit-scenes", type=int, default=300)
+    ap.add_argument("--reps", type=int, default=10)
+    ap.add_argument("--rounds", type=int, default=5)
+    args = ap.parse_args(argv)
+    cfg = preset(args.preset)
+    buckets = fit_buckets(graphs(args.fit, cfg, args.fit_scenes))
+    targets = graphs(args.scenes, cfg, 8)
+    model = HGCRN(cfg.model, cfg.graph)
+    forward = jax.jit(model.apply)
+    rate = matmul_rate()
+    rows = []
+    for i in range(len(targets["agent_mask"])):
+        one = {k: v[i : i + 1] for k, v in targets.items()}
+        packings = {
+            "full budgets": full_budgets(one, 1),
+            "its bucket": pick_bucket(one, buckets),
+            "its own sizes": fit_edge_budgets(one, 1),
+        }
+        batches = {k: schema.model_inputs(pack(one, b)) for k, b in packings.items()}
+        params = model.init(jax.random.key(0), batches["full budgets"])
+        flops = {
+            k: jaxpr_flops(jax.make_jaxpr(model.apply)(params, b).jaxpr) for k, b in batches.items()
+        }
+        for b in batches.values():  # compile each shape
+            jax.block_until_ready(forward(params, b))
+        times: dict[str, list[float]] = {k: [] for k in batches}
+        for r in range(args.rounds):
+            order = list(batches) if r % 2 == 0 else list(batches)[::-1]
+            for k in order:
+                ts = []
+                for _ in range(args.reps):
+                    t = time.perf_counter()
+                    jax.block_until_ready(forward(params, batches[k]))
+                    ts.append(time.perf_counter() - t)
+                times[k].append(float(np.median(ts)))
+        rate = max(rate, matmul_rate())
+        sizes = {
+            "agents": int(one["agent_mask"].sum()),
+            "lanes": int(one["lane_mask"].sum()),
+            "e1 (largest snapshot)": int(one["e1_mask"].sum(-1).max()),
+        }
+        for k, b in packings.items():
+            rows.append(
+                {
+                    "scene": i,
+                    **sizes,
+                    "packing": k,
+                    "lane rows": b.lanes,
+                    "e1 budget": b.e1,
+                    "GFLOP": flops[k] / 1e9,
+                    "ms (median)": 1e3 * float(np.median(times[k])),
+                    "ms at the matmul rate": 1e3 * flops[k] / rate,
+                }
+            )
+            print(rows[-1])
+    write(
+        f"batch1_{args.preset}",
+        rows,
+        list(rows[0]),
+        {
+            "preset": args.preset,
+            "scenes": str(args.scenes),
+            "buckets fitted on": f"{args.fit} (first {args.fit_scenes} scenes)",
+            "buckets": [dataclasses.asdict(b) for b in buckets],
+            "matmul GFLOP/s": rate / 1e9,
+            "reps": args.reps,
+            "rounds": args.rounds,
+        },
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
