@@ -18,7 +18,7 @@ class Gathered(NamedTuple):
     """The part ``gather(nodes, idx)`` (E, w), given as its node rows (N, w) and the
     edges' indices (E,), so that a layer reading it can project whichever is shorter:
     with fewer nodes than edges it projects the N rows and gathers the projections
-    (the same values, bit for bit: each output row is the same dot products)."""
+    (the same values: each output row is the same dot products; bit for bit on CPU)."""
 
     nodes: Array  # (N, w)
     idx: Array  # (E,); out-of-range (padding) rows read zeros, before and after projection
