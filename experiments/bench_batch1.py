@@ -22,21 +22,12 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from experiments.bench_model import jaxpr_flops, matmul_rate
+from experiments.bench_model import jaxpr_flops, matmul_rate, scenes
 from experiments.report import write
 from hgcrn_jax import schema
 from hgcrn_jax.config import preset
-from hgcrn_jax.graph.build import build_graph
-from hgcrn_jax.io.formats import list_any, read_any
 from hgcrn_jax.model.hgcrn import HGCRN
 from hgcrn_jax.pipeline import fit_buckets, fit_edge_budgets, full_budgets, pack, pick_bucket
-
-
-def graphs(root: Path, cfg, limit: int) -> dict[str, np.ndarray]:
-    rows = [build_graph(*read_any(d), cfg.graph)[0] for d in list_any(root)[:limit]]
-    if not rows:
-        raise SystemExit(f"{root}: no scenario found")
-    return schema.stack(rows, cfg.graph)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -49,8 +40,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rounds", type=int, default=5)
     args = ap.parse_args(argv)
     cfg = preset(args.preset)
-    buckets = fit_buckets(graphs(args.fit, cfg, args.fit_scenes))
-    targets = graphs(args.scenes, cfg, 8)
+    buckets = fit_buckets(scenes(args.preset, args.fit_scenes, args.fit))
+    targets = scenes(args.preset, 8, args.scenes)
     model = HGCRN(cfg.model, cfg.graph)
     forward = jax.jit(model.apply)
     rate = matmul_rate()
