@@ -531,7 +531,8 @@ def test_labels_never_reach_the_model_and_snapshots_are_causal(trainer_and_data)
 
     trainer, data, budgets = trainer_and_data
     batch = _batch(data, budgets)
-    assert not set(schema.LABELS) & set(schema.model_inputs(batch))
+    assert "lane_rows" in batch  # packed for the loss, never a model input
+    assert not {*schema.LABELS, *schema.LOSS_ONLY} & set(schema.model_inputs(batch))
     state = trainer.init(batch)
     params = state["params"]
     traj, scores = trainer.predict(params, batch)

@@ -79,6 +79,7 @@ CHOICES: dict[str, tuple[str, ...]] = {
     "model.dtype": ("float32", "bfloat16"),
     "train.score_loss": ("max_margin", "cross_entropy"),
     "train.loss_agents": ("dynamic", "all"),
+    "train.road_lanes": ("reachable", "all"),
     "train.input": ("memory", "stream"),
 }
 PART_FIELDS = {
@@ -175,6 +176,10 @@ class TrainConfig:
     # weight of the on-road term for the modes winner-takes-all leaves untrained
     # (losses.road_loss); 0 is the paper's loss
     lambda_road: float = 0.5
+    # the lanes the on-road term judges a goal against: reachable, the agent's E1 lane
+    # nodes at the last snapshot (its depth-limited search), or all, every lane piece of
+    # the scene's crop (the off-road metric's own lanes)
+    road_lanes: str = "reachable"
     score_margin: float = 0.2
     loss: str = "hgcrn"  # named part (model.registry): the loss function
     # cross_entropy on the best mode (HiVT/QCNet style), or the paper's max_margin

@@ -8,7 +8,8 @@ smooth-L1 on k* (regression over steps 1..T-1 that are valid); the score loss is
 cross-entropy of k* under softmax(q) (the default), or the paper's max-margin loss
 pushing q_{k*} above every other q_k by epsilon. Each term is averaged over participating
 agents of the whole batch. ``train.lambda_road`` (0.5 by default, 0 in the paper) adds
-``road_loss`` for the modes WTA leaves untrained.
+``road_loss`` for the modes WTA leaves untrained, judged against the lanes
+``train.road_lanes`` names.
 """
 
 from __future__ import annotations
@@ -66,7 +67,7 @@ def loss_fn(
     total = cfg.lambda_goal * l_goal + cfg.lambda_reg * l_reg + cfg.lambda_score * l_score
     parts = {"loss": total, "goal": l_goal, "reg": l_reg, "score": l_score, "agents": n}
     if cfg.lambda_road:
-        l_road, judged = road_loss_and_count(traj, batch, w, k_star, lane_radius)
+        l_road, judged = road_loss_and_count(traj, batch, w, k_star, lane_radius, cfg.road_lanes)
         total = total + cfg.lambda_road * l_road
         parts = {**parts, "loss": total, "road": l_road, "road_count": judged}
     return total, parts
@@ -98,7 +99,7 @@ def across_devices(
     return total, {**out, "loss": total, "agents": n.sum()}
 
 
-ROAD_MARGIN = 3.0  # metres from the nearest reachable lane node before a goal is "off"
+ROAD_MARGIN = 3.0  # metres from the nearest lane (node or piece) before a goal is "off"
 ROAD_MIN_SPEED = 1.0  # m/s: parked and waiting vehicles are left alone
 
 
@@ -108,9 +109,61 @@ def road_loss(
     w: jax.Array,
     k_star: jax.Array,
     lane_radius: float,
+    lanes: str = "reachable",
 ) -> jax.Array:
     """The on-road term (see ``road_loss_and_count``)."""
-    return road_loss_and_count(traj, batch, w, k_star, lane_radius)[0]
+    return road_loss_and_count(traj, batch, w, k_star, lane_radius, lanes)[0]
+
+
+def reachable_lane_distance(goals: jax.Array, batch: dict[str, jax.Array]) -> jax.Array:
+    """goals (B, A, K, 2) -> (B, A, K): the distance of each goal to the nearest lane node
+    its agent can reach (its E1 set at the last snapshot); inf for an agent without one."""
+    B, A, K = goals.shape[:3]
+    src, tgt, mask = batch["e1"][-1, 0], batch["e1"][-1, 1], batch["e1_mask"][-1]  # (E,)
+    lanes = batch["lane_coord"]  # (N_l, 2) metres
+    d = jnp.linalg.norm(
+        jnp.take(goals.reshape(B * A, K, 2), src, axis=0, mode="fill", fill_value=0.0)
+        - jnp.take(lanes, tgt, axis=0, mode="fill", fill_value=0.0)[:, None],
+        axis=-1,
+    )  # (E, K)
+    seg = jnp.where(mask, src, B * A)
+    return jax.ops.segment_min(d, seg, num_segments=B * A).reshape(B, A, K)
+
+
+def scene_lane_distance(goals: jax.Array, batch: dict[str, jax.Array]) -> jax.Array:
+    """goals (B, A, K, 2) -> (B, A, K): the distance of each goal to the nearest lane piece
+    of its own scene, the centerline segment mid -/+ piece / 2 (what the off-road metric
+    measures, ``metrics.distance_to_lanes``); inf for a scene without lanes. The nearest
+    piece is chosen without a gradient and the distance to it computed again with one, so
+    the backward pass keeps no (B, A*K, L) array."""
+    B, A, K = goals.shape[:3]
+    rows = batch["lane_rows"]  # (B, L) packed row of each lane slot, N_l where none
+    has = rows < batch["lane_coord"].shape[0]
+    a = jnp.take(
+        batch["lane_coord"] - 0.5 * batch["lane_feat"][:, 2:4],
+        rows,
+        axis=0,
+        mode="fill",
+        fill_value=0.0,
+    )  # (B, L, 2) segment starts
+    ab = jnp.take(batch["lane_feat"][:, 2:4], rows, axis=0, mode="fill", fill_value=0.0)
+    p = goals.reshape(B, A * K, 2)
+
+    def dist2(p, a, ab):  # x and y apart (no trailing axis of 2): 8x faster on XLA's CPU
+        dx, dy = p[..., 0] - a[..., 0], p[..., 1] - a[..., 1]
+        bx, by = ab[..., 0], ab[..., 1]
+        t = jnp.clip((dx * bx + dy * by) / jnp.maximum(bx * bx + by * by, 1e-12), 0.0, 1.0)
+        rx, ry = dx - t * bx, dy - t * by
+        return rx * rx + ry * ry
+
+    full = dist2(jax.lax.stop_gradient(p)[:, :, None], a[:, None], ab[:, None])  # (B, A*K, L)
+    near = jnp.argmin(jnp.where(has[:, None], full, jnp.inf), axis=-1)  # (B, A*K)
+
+    def pick(x):  # (B, L, 2) -> (B, A*K, 2): each goal's nearest piece
+        return jnp.take_along_axis(x, near[..., None], axis=1)
+
+    d = jnp.sqrt(dist2(p, pick(a), pick(ab)) + 1e-12)  # a finite gradient on a centerline
+    return jnp.where(has.any(-1, keepdims=True), d, jnp.inf).reshape(B, A, K)
 
 
 def road_loss_and_count(
@@ -119,31 +172,31 @@ def road_loss_and_count(
     w: jax.Array,
     k_star: jax.Array,
     lane_radius: float,
+    lanes: str = "reachable",
 ) -> tuple[jax.Array, jax.Array]:
     """How far (beyond ``ROAD_MARGIN``) the goals of the modes that winner-takes-all does
-    not train (every mode but k*) of moving road users lie from the nearest lane node
-    the agent can reach (its E1 set at the last snapshot, the paper's depth-limited
-    search), averaged over those modes. The mode k* is left to the regression loss (its
-    target may lie beyond the reachable lanes), and so is a goal beyond the lane crop
-    radius, where no lane is known. Returns (the mean, the number of modes judged)."""
-    B, A, K = traj.shape[:3]
-    src, tgt, mask = batch["e1"][-1, 0], batch["e1"][-1, 1], batch["e1_mask"][-1]  # (E,)
-    goals = traj[..., -1, :].reshape(B * A, K, 2)
-    lanes = batch["lane_coord"]  # (N_l, 2) metres
-    d = jnp.linalg.norm(
-        jnp.take(goals, src, axis=0, mode="fill", fill_value=0.0)
-        - jnp.take(lanes, tgt, axis=0, mode="fill", fill_value=0.0)[:, None],
-        axis=-1,
-    )  # (E, K)
-    seg = jnp.where(mask, src, B * A)
-    near = jax.ops.segment_min(d, seg, num_segments=B * A)  # (B*A, K); inf without edges
-    has = jnp.isfinite(near[:, 0])
+    not train (every mode but k*) of moving road users lie from the road, averaged over
+    those modes. ``lanes`` says which road (``train.road_lanes``): ``reachable``, the
+    nearest lane node the agent can reach (its E1 set at the last snapshot, the paper's
+    depth-limited search, which ends where constant velocity would take the agent: a
+    quarter of the embedded focal agents end farther than 3 m from it); ``all``, the
+    nearest lane piece of the scene, as the off-road metric judges. The mode k* is left to
+    the regression loss (its target may lie off the lanes), and so is a goal beyond the
+    lane crop radius, where no lane is known. Returns (the mean, the number of modes
+    judged)."""
+    K = traj.shape[2]
+    goals = traj[..., -1, :]  # (B, A, K, 2)
+    if lanes == "all":
+        near = scene_lane_distance(goals, batch)
+    else:
+        near = reachable_lane_distance(goals, batch)
+    has = jnp.isfinite(near[..., 0])  # (B, A)
     state = batch["agent_state"][:, -1]  # (B, A, 6)
     moving = jnp.linalg.norm(state[..., 2:4], axis=-1) > ROAD_MIN_SPEED
     road_user = jnp.isin(batch["agent_type"], jnp.asarray(ROAD_USERS))
-    sel = (w > 0) & moving & road_user & has.reshape(B, A)
-    off = jax.nn.relu(jnp.where(has[:, None], near, 0.0) - ROAD_MARGIN).reshape(B, A, K)
-    inside = jnp.linalg.norm(traj[..., -1, :], axis=-1) < lane_radius - ROAD_MARGIN
+    sel = (w > 0) & moving & road_user & has
+    off = jax.nn.relu(jnp.where(has[..., None], near, 0.0) - ROAD_MARGIN)
+    inside = jnp.linalg.norm(goals, axis=-1) < lane_radius - ROAD_MARGIN
     judged = inside & (jax.nn.one_hot(k_star, K) == 0) & sel[..., None]  # (B, A, K)
     jw = judged.astype(traj.dtype)
     return (off * jw).sum() / jnp.maximum(jw.sum(), 1.0), jw.sum()
