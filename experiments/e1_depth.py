@@ -1,11 +1,15 @@
 """How often the E1 search-depth cap binds: the share of observed (agent, snapshot)
 pairs whose depth by the paper's rule, ceil(speed * horizon / gap), is above the cap of
 each preset, on the embedded data and on the real AV2 sample; beside the cap before
-it was derived from ``graph.depth_cap_speed`` (20 at av2, 8 at tiny).
+it was derived from ``graph.depth_cap_speed`` (20 at av2, 8 at tiny). With
+``--processed`` (a preprocessed split), also where the true endpoints lie against the
+lanes E1 reaches: what the on-road term judges with ``train.road_lanes=reachable``.
 
-    python -m experiments.e1_depth --data data/sim/train --real ../shared/data/av2
+    python -m experiments.e1_depth --data data/sim/train --real ../shared/data/av2 \
+        --processed data/processed/tiny/train
 
-Writes ``experiments/results/e1_depth.md``. Speeds are each snapshot's mean speed over its
+Writes ``experiments/results/e1_depth.md``, keeping the sections written by hand after
+its own (from the first ``## `` heading on). Speeds are each snapshot's mean speed over its
 observed displacements (``graph.edges.snapshot_speed``); the gap is the preset's lane
 spacing (a scene's mean gap is about that).
 """
@@ -20,7 +24,10 @@ import numpy as np
 from hgcrn_jax.config import PRESETS
 from hgcrn_jax.fsutil import write_bytes_atomic
 from hgcrn_jax.io.av2 import list_scenario_dirs, read_scenario_dir
-from hgcrn_jax.scenario import STEP_S
+from hgcrn_jax.losses import ROAD_MARGIN, ROAD_MIN_SPEED
+from hgcrn_jax.metrics import distance_to_lanes
+from hgcrn_jax.scenario import DYNAMIC_OBJECT_TYPES, ROAD_USERS, STEP_S
+from hgcrn_jax.shards import load_split
 
 HEADER = """# The E1 search-depth cap: how often it binds
 
@@ -78,17 +85,100 @@ def report(speeds: dict[str, np.ndarray]) -> str:
     return "\n".join(lines) + f"\n\n{stats}\n"
 
 
+def endpoint_reach(data: dict[str, np.ndarray], lane_radius: float) -> dict[str, np.ndarray]:
+    """Preprocessed scenes -> for the agents the on-road term judges (moving road users of
+    a dynamic type, observed now, their true endpoint inside the lane crop): whether each
+    is the focal agent, its true endpoint's distance (m) to the nearest lane node its E1
+    set reaches at the last snapshot and to the nearest lane piece of the scene, and
+    whether the endpoint lies ahead of the farthest reachable node along the heading."""
+    out: dict[str, list] = {"focal": [], "reachable": [], "any": [], "beyond": []}
+    for s in range(len(data["agent_mask"])):
+        e1, m = data["e1"][s, -1], data["e1_mask"][s, -1]
+        lm = data["lane_mask"][s]
+        coord, vec = data["lane_coord"][s], data["lane_feat"][s, :, 2:4]
+        state = data["agent_state"][s, -1]
+        ok = (
+            data["agent_mask"][s]
+            & data["agent_valid"][s, -1]
+            & data["target_valid"][s, :, -1]
+            & (data["agent_type"][s] < len(DYNAMIC_OBJECT_TYPES))
+            & np.isin(data["agent_type"][s], ROAD_USERS)
+            & (np.linalg.norm(state[:, 2:4], axis=-1) > ROAD_MIN_SPEED)
+            & (np.linalg.norm(data["target"][s, :, -1], axis=-1) < lane_radius - ROAD_MARGIN)
+        )
+        for a in np.nonzero(ok)[0]:
+            reach = coord[e1[1][m & (e1[0] == a)]]
+            if not len(reach):
+                continue
+            goal, pos, heading = data["target"][s, a, -1], state[a, :2], state[a, 4:6]
+            out["focal"].append(a == 0)
+            out["reachable"].append(np.linalg.norm(reach - goal, axis=-1).min())
+            out["any"].append(float(distance_to_lanes(goal[None], coord[lm], vec[lm])[0]))
+            out["beyond"].append((goal - pos) @ heading > ((reach - pos) @ heading).max())
+    return {k: np.asarray(v) for k, v in out.items()}
+
+
+def reach_report(r: dict[str, np.ndarray], source: Path, scenes: int) -> str:
+    lines = [
+        "## Where the true endpoints lie against the lanes E1 reaches",
+        "",
+        f"`--processed {source}` ({scenes} scenes): the agents the on-road term judges "
+        f"(moving road users, endpoint inside the lane crop). A cell is the share whose "
+        f"true endpoint is farther than {ROAD_MARGIN:.0f} m (`losses.ROAD_MARGIN`) from "
+        "the road as `train.road_lanes` defines it: the nearest reachable lane node "
+        "(`reachable`) or the nearest lane piece of the scene (`all`). A mode placed "
+        "where the truth is would be pulled back by the `reachable` term that often.",
+        "",
+        "| agents | count | off the reachable lanes | of which ahead of the farthest "
+        "reachable node | off every lane (`all`) |",
+        "|---|---|---|---|---|",
+    ]
+    for name, sel in (("judged agents", np.ones_like(r["focal"])), ("focal", r["focal"])):
+        off = r["reachable"][sel] > ROAD_MARGIN
+        ahead = off & r["beyond"][sel]
+        lines.append(
+            f"| {name} | {int(sel.sum())} | {100 * off.mean():.1f}% | "
+            f"{100 * ahead.mean():.1f}% | {100 * np.mean(r['any'][sel] > ROAD_MARGIN):.1f}% |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def kept_sections(path: Path) -> str:
+    """What was written by hand after the generated part: from its first ``## `` heading
+    that the script does not write itself."""
+    if not path.is_file():
+        return ""
+    text = path.read_text()
+    own = "## Where the true endpoints lie"
+    parts = text.split("\n## ")
+    rest = ["## " + p for p in parts[1:] if not ("## " + p).startswith(own)]
+    return "\n" + "\n".join(rest) if rest else ""
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--data", type=Path, default=Path("data/sim/train"))
     ap.add_argument("--real", type=Path, default=None)
     ap.add_argument("--limit", type=int, default=600)
+    ap.add_argument(
+        "--processed",
+        type=Path,
+        default=None,
+        help="a preprocessed split of the tiny preset: adds the endpoints' reach table",
+    )
     ap.add_argument("--out", type=Path, default=Path("experiments/results/e1_depth.md"))
     args = ap.parse_args(argv)
     speeds = {"embedded": snapshot_speeds(list_scenario_dirs(args.data)[: args.limit])}
     if args.real is not None:
         speeds["real AV2 sample"] = snapshot_speeds(list_scenario_dirs(args.real))
     md = HEADER.format(limit=args.limit) + report(speeds)
+    if args.processed is not None:
+        cfg = PRESETS["tiny"]
+        data = load_split(args.processed, cfg.graph, cfg.graph_hash())
+        md += "\n" + reach_report(
+            endpoint_reach(data, cfg.graph.lane_radius), args.processed, len(data["agent_mask"])
+        )
+    md += kept_sections(args.out)
     write_bytes_atomic(args.out, md.encode())
     print(md)
     return 0

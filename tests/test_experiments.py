@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
+
 from experiments.run import main as run_main
 from experiments.sweeps import SWEEPS
 
@@ -49,6 +51,31 @@ def test_the_e1_depth_report_reads_a_real_scene(av2_sample_dir, tmp_path):
     md = out.read_text()
     for name, cfg in PRESETS.items():
         assert f"| {name} | {cfg.graph.max_depth} |" in md
+
+
+def test_the_e1_depth_report_places_true_endpoints_and_keeps_hand_written_notes(
+    av2_sample_dir, tiny_processed, tmp_path
+):
+    """A piece of any lane is never farther than the nearest reachable node (the nodes
+    are midpoints of the scene's pieces); a section written by hand after the report
+    survives a rewrite, the report's own sections are not doubled."""
+    from experiments.e1_depth import endpoint_reach
+    from experiments.e1_depth import main as e1_main
+    from hgcrn_jax.config import preset
+    from hgcrn_jax.shards import load_split
+
+    g = preset("tiny").graph
+    r = endpoint_reach(load_split(tiny_processed / "train", g, preset("tiny").graph_hash()), 60.0)
+    assert len(r["any"]) > 10 and np.all(r["any"] <= r["reachable"] + 1e-4)
+    out = tmp_path / "e1.md"
+    out.write_text("old report\n\n## Notes by hand\n\nkeep me\n")
+    argv = ["--data", str(av2_sample_dir.parent), "--out", str(out)]
+    argv += ["--processed", str(tiny_processed / "train")]
+    for _ in range(2):
+        assert e1_main(argv) == 0
+    md = out.read_text()
+    assert "old report" not in md and md.count("## Notes by hand\n\nkeep me") == 1
+    assert md.count("## Where the true endpoints lie") == 1 and "| focal |" in md
 
 
 def test_the_figure_grid_tiles_eval_figures(trained_run, av2_sample_dir, tmp_path):
