@@ -52,6 +52,12 @@ STEPS: list[tuple[str, str, str] | tuple[str, str, str, str]] = [
         "road + the @1 mode by least expected endpoint error",
         "road",
     ),
+    (
+        "road_all",
+        "train.road_lanes=all",
+        "top_mode + the on-road term against every lane piece of the crop, not the reachable",
+        "top_mode",
+    ),
 ]
 DEFAULT_ROW = "top_mode"  # the default recipe
 PAPER = [  # every default the rows below change, set back to the paper's
@@ -60,6 +66,7 @@ PAPER = [  # every default the rows below change, set back to the paper's
     "train.score_loss=max_margin",
     "train.loss_agents=all",
     "train.lambda_road=0",
+    "train.road_lanes=reachable",
     "model.top_mode=probability",
 ]
 
@@ -120,7 +127,9 @@ def run_one(name: str, seed: int, data: Path, runs: Path, log, real: Path | None
 
 def _mean_std(values: list[float]) -> str:
     v = np.asarray(values, float)
-    return f"{v.mean():.2f} ± {v.std(ddof=1) if len(v) > 1 else 0.0:.2f}"
+    if len(v) < 2:  # one seed has no spread to show
+        return f"{v.mean():.2f}"
+    return f"{v.mean():.2f} ± {v.std(ddof=1):.2f}"
 
 
 def table(results: dict[str, list[dict]], split: str) -> str:
@@ -220,7 +229,7 @@ def main(argv: list[str] | None = None) -> int:
         "`backwards_modes`: the share of modes of moving agents that end behind the "
         "agent's current position (`metrics`). The rows up to smooth_paths rank modes by "
         "probability; top_mode builds on road (smooth_paths measured worse) and is the "
-        f"default recipe ({DEFAULT_ROW}).",
+        f"default recipe ({DEFAULT_ROW}); road_all builds on top_mode.",
         "",
     ]
     everyone = [r for rs in results.values() for r in rs]
