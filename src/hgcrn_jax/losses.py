@@ -178,8 +178,8 @@ def road_loss_and_count(
     not train (every mode but k*) of moving road users lie from the road, averaged over
     those modes. ``lanes`` says which road (``train.road_lanes``): ``reachable``, the
     nearest lane node the agent can reach (its E1 set at the last snapshot, the paper's
-    depth-limited search, which ends where constant velocity would take the agent: a
-    quarter of the embedded focal agents end farther than 3 m from it); ``all``, the
+    depth-limited search, about as deep as constant velocity goes: 29% of the embedded
+    focal agents end farther than 3 m from it, ``experiments/e1_depth.py``); ``all``, the
     nearest lane piece of the scene, as the off-road metric judges. The mode k* is left to
     the regression loss (its target may lie off the lanes), and so is a goal beyond the
     lane crop radius, where no lane is known. Returns (the mean, the number of modes
