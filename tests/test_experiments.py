@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pytest
 
 from experiments.run import main as run_main
 from experiments.sweeps import SWEEPS
@@ -116,3 +117,40 @@ def test_the_ab_benchmark_times_both_checkouts_in_turns_and_cleans_up(av2_sample
     assert "hgcrn-ab-" not in listed  # the temporary worktree is gone
     with pytest.raises(SystemExit, match="not a git revision"):
         compare("no-such-rev", "tiny", av2_sample_dir.parent, 1, sets=sets)
+
+
+def test_the_error_breakdown_splits_the_best_mode_error_along_and_across_the_heading():
+    """Two hand-made focal agents at the origin heading +x: one ends 10 m to the side
+    (a turn), its best mode 5 m short along the heading; one ends straight ahead, its
+    best mode 2 m short and 1 m aside."""
+    from experiments.error_breakdown import breakdown
+
+    S, P, A, F = 2, 2, 1, 3
+    state = np.zeros((S, P, A, 6), np.float32)
+    state[..., 4] = 1.0  # heading +x
+    target = np.zeros((S, A, F, 2), np.float32)
+    target[0, 0, -1], target[1, 0, -1] = (30.0, 10.0), (40.0, 0.0)
+    data = {
+        "agent_valid": np.ones((S, P, A), bool),
+        "target_valid": np.ones((S, A, F), bool),
+        "target": target,
+        "agent_state": state,
+    }
+    ends = np.array([[[25.0, 10.0], [30.0, -20.0]], [[38.0, 1.0], [0.0, 0.0]]])  # (S, K, 2)
+    g = breakdown(ends, data, turn_offset=5.0)
+    assert g["turns"]["count"] == 1 and g["straight"]["count"] == 1
+    assert g["turns"]["along"] == pytest.approx(5.0) and g["turns"]["cross"] == pytest.approx(0.0)
+    assert g["straight"]["along"] == pytest.approx(2.0)
+    assert g["straight"]["cross"] == pytest.approx(1.0)
+    assert g["all"]["minFDE"] == pytest.approx((5.0 + np.hypot(2.0, 1.0)) / 2)
+    assert g["turns"]["share"] + g["straight"]["share"] == pytest.approx(1.0)
+
+
+def test_the_error_breakdown_reports_a_trained_run(trained_run, tiny_processed, tmp_path):
+    from experiments.error_breakdown import main as breakdown_main
+
+    out = tmp_path / "breakdown.md"
+    argv = ["--checkpoint", str(trained_run), "--data", str(tiny_processed / "val")]
+    assert breakdown_main([*argv, "--out", str(out)]) == 0
+    md = out.read_text()
+    assert f"--checkpoint {trained_run}" in md and f"| {trained_run} | turns |" in md
