@@ -66,9 +66,9 @@ def _road_batch() -> dict[str, jax.Array]:
 
 def test_a_goal_on_the_road_beyond_the_reachable_lanes_is_on_the_road_for_all_lanes():
     """A mode that drives on along the road past where the agent's depth-limited search
-    ends is off-road for ``reachable`` (the reason a quarter of the embedded focal agents'
-    true endpoints would be pulled back) and on the road for ``all``; a goal 10 m beside
-    the road is off by 10 m for both."""
+    ends is off-road for ``reachable`` (so are 29% of the embedded focal agents' true
+    endpoints, ``experiments/e1_depth.py``) and on the road for ``all``; a goal 10 m
+    beside the road is off by 10 m for both."""
     batch = _road_batch()
     goals = jnp.array([[40.0, 8.0], [90.0, 0.0], [20.0, 10.0]])  # k*, on far, beside
     traj = jnp.repeat(goals[:, None], 2, axis=1)[None, None]  # (1, 1, K=3, F=2, 2)
