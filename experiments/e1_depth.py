@@ -24,9 +24,9 @@ import numpy as np
 from hgcrn_jax.config import PRESETS
 from hgcrn_jax.fsutil import write_bytes_atomic
 from hgcrn_jax.io.av2 import list_scenario_dirs, read_scenario_dir
-from hgcrn_jax.losses import ROAD_MARGIN, ROAD_MIN_SPEED
+from hgcrn_jax.losses import ROAD_MARGIN, loss_agents, moving_road_users
 from hgcrn_jax.metrics import distance_to_lanes
-from hgcrn_jax.scenario import DYNAMIC_OBJECT_TYPES, ROAD_USERS, STEP_S
+from hgcrn_jax.scenario import STEP_S
 from hgcrn_jax.shards import load_split
 
 HEADER = """# The E1 search-depth cap: how often it binds
@@ -92,21 +92,14 @@ def endpoint_reach(data: dict[str, np.ndarray], lane_radius: float) -> dict[str,
     set reaches at the last snapshot and to the nearest lane piece of the scene, and
     whether the endpoint lies ahead of the farthest reachable node along the heading."""
     out: dict[str, list] = {"focal": [], "reachable": [], "any": [], "beyond": []}
+    inside = np.linalg.norm(data["target"][:, :, -1], axis=-1) < lane_radius - ROAD_MARGIN
+    judged = np.asarray(loss_agents(data, PRESETS["tiny"].train) & moving_road_users(data)) & inside
     for s in range(len(data["agent_mask"])):
         e1, m = data["e1"][s, -1], data["e1_mask"][s, -1]
         lm = data["lane_mask"][s]
         coord, vec = data["lane_coord"][s], data["lane_feat"][s, :, 2:4]
         state = data["agent_state"][s, -1]
-        ok = (
-            data["agent_mask"][s]
-            & data["agent_valid"][s, -1]
-            & data["target_valid"][s, :, -1]
-            & (data["agent_type"][s] < len(DYNAMIC_OBJECT_TYPES))
-            & np.isin(data["agent_type"][s], ROAD_USERS)
-            & (np.linalg.norm(state[:, 2:4], axis=-1) > ROAD_MIN_SPEED)
-            & (np.linalg.norm(data["target"][s, :, -1], axis=-1) < lane_radius - ROAD_MARGIN)
-        )
-        for a in np.nonzero(ok)[0]:
+        for a in np.nonzero(judged[s])[0]:
             reach = coord[e1[1][m & (e1[0] == a)]]
             if not len(reach):
                 continue

@@ -26,6 +26,22 @@ def smooth_l1(x: jax.Array, beta: float = 1.0) -> jax.Array:
     return jnp.where(ax < beta, 0.5 * ax * ax / beta, ax - 0.5 * beta)
 
 
+def loss_agents(batch: dict[str, jax.Array], cfg: TrainConfig) -> jax.Array:
+    """(B, A) bool: the agents that take part in the loss (see the module docstring)."""
+    agent = batch["agent_mask"] & batch["agent_valid"][:, -1] & batch["target_valid"][..., -1]
+    if cfg.loss_agents == "dynamic":
+        agent = agent & (batch["agent_type"] < len(DYNAMIC_OBJECT_TYPES))
+    return agent
+
+
+def moving_road_users(batch: dict[str, jax.Array]) -> jax.Array:
+    """(B, A) bool: road users faster than ``ROAD_MIN_SPEED`` now, whom the road term
+    judges (parked and waiting vehicles, and pedestrians, are left alone)."""
+    state = batch["agent_state"][:, -1]  # (B, A, 6)
+    moving = jnp.linalg.norm(state[..., 2:4], axis=-1) > ROAD_MIN_SPEED
+    return moving & jnp.isin(batch["agent_type"], jnp.asarray(ROAD_USERS))
+
+
 def loss_fn(
     traj: jax.Array,
     scores: jax.Array,
@@ -37,10 +53,7 @@ def loss_fn(
     graph's lane crop: beyond it the road term knows no lane and judges nothing."""
     target = batch["target"]  # (B, A, F, 2)
     tvalid = batch["target_valid"]  # (B, A, F)
-    agent = batch["agent_mask"] & batch["agent_valid"][:, -1] & tvalid[..., -1]
-    if cfg.loss_agents == "dynamic":
-        agent = agent & (batch["agent_type"] < len(DYNAMIC_OBJECT_TYPES))
-    w = agent.astype(traj.dtype)
+    w = loss_agents(batch, cfg).astype(traj.dtype)
     n = jnp.maximum(w.sum(), 1.0)
     K = traj.shape[2]
 
@@ -191,10 +204,7 @@ def road_loss_and_count(
     else:
         near = reachable_lane_distance(goals, batch)
     has = jnp.isfinite(near[..., 0])  # (B, A)
-    state = batch["agent_state"][:, -1]  # (B, A, 6)
-    moving = jnp.linalg.norm(state[..., 2:4], axis=-1) > ROAD_MIN_SPEED
-    road_user = jnp.isin(batch["agent_type"], jnp.asarray(ROAD_USERS))
-    sel = (w > 0) & moving & road_user & has
+    sel = (w > 0) & moving_road_users(batch) & has
     off = jax.nn.relu(jnp.where(has[..., None], near, 0.0) - ROAD_MARGIN)
     inside = jnp.linalg.norm(goals, axis=-1) < lane_radius - ROAD_MARGIN
     judged = inside & (jax.nn.one_hot(k_star, K) == 0) & sel[..., None]  # (B, A, K)
