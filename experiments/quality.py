@@ -53,6 +53,12 @@ STEPS: list[tuple[str, str, str] | tuple[str, str, str, str]] = [
         "road",
     ),
     (
+        "lane_goals",
+        "model.decoder=lanes",
+        "top_mode + each mode's goal anchored on the lane graph by a pointer over lane nodes",
+        "top_mode",
+    ),
+    (
         "road_all",
         "train.road_lanes=all",
         "top_mode + the on-road term against every lane piece of the crop, not the reachable",
@@ -229,7 +235,7 @@ def main(argv: list[str] | None = None) -> int:
         "`backwards_modes`: the share of modes of moving agents that end behind the "
         "agent's current position (`metrics`). The rows up to smooth_paths rank modes by "
         "probability; top_mode builds on road (smooth_paths measured worse) and is the "
-        f"default recipe ({DEFAULT_ROW}); road_all builds on top_mode.",
+        f"default recipe ({DEFAULT_ROW}); lane_goals and road_all each build on top_mode.",
         "",
     ]
     everyone = [r for rs in results.values() for r in rs]

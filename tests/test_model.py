@@ -460,6 +460,7 @@ def test_non_finite_loss_stops_with_the_step_and_no_checkpoint(tiny_processed, t
         "model.remat=true",
         "model.gate=max",
         "model.decoder=paper",
+        "model.decoder=lanes",
         "model.local_motion=false",
     ],
 )
@@ -483,6 +484,8 @@ def test_ablation_variants_run(trainer_and_data, switch):
         assert set(p["motion_encoder"]) == {"state_embed"}
     if switch == "model.num_gcm_layers=0":
         assert "encoder" not in p and "static" not in p
+    if switch == "model.decoder=lanes":
+        assert "lane_anchor" in p["decoder"]
 
 
 def _count(tree) -> int:
@@ -531,8 +534,8 @@ def test_labels_never_reach_the_model_and_snapshots_are_causal(trainer_and_data)
 
     trainer, data, budgets = trainer_and_data
     batch = _batch(data, budgets)
-    assert "lane_rows" in batch  # packed for the loss, never a model input
-    assert not {*schema.LABELS, *schema.LOSS_ONLY} & set(schema.model_inputs(batch))
+    assert "lane_rows" in schema.model_inputs(batch)  # a scene's own lanes, for the decoder
+    assert not set(schema.LABELS) & set(schema.model_inputs(batch))
     state = trainer.init(batch)
     params = state["params"]
     traj, scores = trainer.predict(params, batch)
@@ -880,6 +883,83 @@ def test_the_smooth_decoder_draws_smooth_paths_from_the_same_anchor():
     tz, _ = smooth.apply(zero, h, jnp.asarray(state))
     cv = 0.1 * np.arange(1, F + 1)[:, None] * np.array([1.0, 0.0])
     np.testing.assert_allclose(np.asarray(tz), np.broadcast_to(cv, tz.shape), atol=1e-4)
+
+
+def _lane_scene(rng, B=2, A=3, L=5, d=8):
+    """B scenes of A agents and L lane slots (the last slot of each empty), packed."""
+    from hgcrn_jax.model.decoder import Lanes
+    from hgcrn_jax.model.graph_batch import COORD_SCALE
+
+    Nl = B * (L - 1)
+    rows = np.full((B, L), Nl, np.int32)
+    rows[:, : L - 1] = np.arange(Nl).reshape(B, L - 1)
+    lanes = Lanes(
+        h=jnp.asarray(rng.normal(size=(Nl, d)), jnp.float32),
+        coord=jnp.asarray(rng.uniform(-50, 50, (Nl, 2)) * COORD_SCALE, jnp.float32),
+        mask=jnp.ones((Nl,), bool),
+        rows=jnp.asarray(rows),
+    )
+    ang = rng.uniform(-np.pi, np.pi, B * A)
+    state = np.zeros((B * A, 6), np.float32)
+    state[:, :2] = rng.uniform(-20, 20, (B * A, 2)) * COORD_SCALE
+    state[:, 2:4] = rng.uniform(0, 10, (B * A, 1)) * np.stack([np.cos(ang), np.sin(ang)], -1)
+    state[:, 4:6] = np.stack([np.cos(ang), np.sin(ang)], -1)
+    h = jnp.asarray(rng.normal(size=(B * A, d)), jnp.float32)
+    return h, jnp.asarray(state), lanes
+
+
+def test_lane_goals_point_at_the_lanes_of_the_agents_own_scene():
+    """The lanes decoder's untrained anchor, with the goal offsets zeroed and the width of
+    its prior made huge, is the plain mean of the candidates: every lane node of the
+    agent's own scene and its constant-velocity endpoint. Another scene's lanes and empty
+    slots never count, and the anchor turns with the scene."""
+    from hgcrn_jax.model.graph_batch import COORD_SCALE
+    from hgcrn_jax.model.registry import get
+
+    rng = np.random.default_rng(3)
+    B, A, L, d, K, F = 2, 3, 5, 8, 4, 60
+    h, state, lanes = _lane_scene(rng, B, A, L, d)
+    dec = get("decoder", "lanes")(d, K, F)
+    assert dec.reads_lanes and not get("decoder", "anchored")(d, K, F).reads_lanes
+    params = dec.init(jax.random.key(0), h, state, lanes)
+    p = jax.tree.map(lambda x: x, params)
+    p["params"]["goal_head"] = jax.tree.map(jnp.zeros_like, p["params"]["goal_head"])
+    p["params"]["lane_anchor"]["log_width"] = jnp.full((K,), 20.0)  # a flat prior
+    traj, _ = dec.apply(p, h, state, lanes)
+    s = np.asarray(state)
+    xy = np.asarray(lanes.coord).reshape(B, L - 1, 2) / COORD_SCALE
+    cv_end = s[:, :2] / COORD_SCALE + 6.0 * s[:, 2:4]
+    want = (xy.repeat(A, 0).sum(1) + cv_end) / L  # L - 1 lane nodes and the CV endpoint
+    for k in range(K):
+        np.testing.assert_allclose(np.asarray(traj[:, k, -1]), want, atol=1e-3)
+
+    # another scene's lanes do not move an agent's forecast; its own do
+    traj, _ = dec.apply(params, h, state, lanes)
+    moved = lanes._replace(coord=lanes.coord.at[L - 1 :].add(3.0))  # scene 1's nodes
+    t2, _ = dec.apply(params, h, state, moved)
+    np.testing.assert_array_equal(np.asarray(t2[:A]), np.asarray(traj[:A]))
+    assert not np.allclose(np.asarray(t2[A:]), np.asarray(traj[A:]))
+
+    # the prior alone (offsets zeroed, 10 m width): the goals sit near the CV endpoint,
+    # pulled towards the lane nodes near it, and turn with the scene (agents, velocities,
+    # headings and lanes turned together)
+    p = jax.tree.map(lambda x: x, params)
+    p["params"]["goal_head"] = jax.tree.map(jnp.zeros_like, p["params"]["goal_head"])
+    goals = np.asarray(dec.apply(p, h, state, lanes)[0][:, :, -1])
+    c, sn = np.cos(0.7), np.sin(0.7)
+    rot = lambda v: np.stack([c * v[..., 0] - sn * v[..., 1], sn * v[..., 0] + c * v[..., 1]], -1)  # noqa: E731
+    s2 = s.copy()
+    for sl in (slice(0, 2), slice(2, 4), slice(4, 6)):
+        s2[:, sl] = rot(s[:, sl])
+    turned = lanes._replace(coord=jnp.asarray(rot(np.asarray(lanes.coord)), jnp.float32))
+    g3 = np.asarray(dec.apply(p, h, jnp.asarray(s2), turned)[0][:, :, -1])
+    np.testing.assert_allclose(g3, rot(goals), atol=1e-3)
+    # each goal is the prior-weighted mean of its scene's candidates
+    cand = np.concatenate([xy.repeat(A, 0), cv_end[:, None]], 1)  # (B*A, L, 2)
+    logit = -np.sum((cand - cv_end[:, None]) ** 2, -1) / (2 * 10.0**2)
+    w = np.exp(logit - logit.max(1, keepdims=True))
+    w /= w.sum(1, keepdims=True)
+    np.testing.assert_allclose(goals[:, 0], np.einsum("nl,nlc->nc", w, cand), atol=1e-3)
 
 
 def test_switches_a_variant_would_ignore_are_refused():

@@ -121,7 +121,8 @@ def _pack_edges(
 def pack(rows: dict[str, np.ndarray], budgets: EdgeBudgets) -> dict[str, np.ndarray]:
     """Scenario-stacked arrays (B, ...) -> a packed batch for the model. ``overflow`` holds
     the number of edges dropped because the batch exceeded its budgets; ``lane_rows`` maps
-    each scenario's lane slots to their packed rows, for the loss (``schema.LOSS_ONLY``)."""
+    each scenario's lane slots to their packed rows (the on-road term and a decoder that
+    reads the lanes find a scene's own lane nodes through it)."""
     B, P, A = rows["agent_valid"].shape
     L = rows["lane_mask"].shape[1]
     Na, Nl = B * A, budgets.lanes or B * L
@@ -147,7 +148,7 @@ def pack(rows: dict[str, np.ndarray], budgets: EdgeBudgets) -> dict[str, np.ndar
         and k.split("_mask")[0] not in EDGE_FIELDS
         and not k.startswith("lane_")
     }
-    out["lane_rows"] = lane_row.astype(np.int32)  # (B, L), for the loss (schema.LOSS_ONLY)
+    out["lane_rows"] = lane_row.astype(np.int32)  # (B, L)
     kept = lane_row < Nl
     for k in ("lane_feat", "lane_coord", "lane_mask"):
         v = rows[k]

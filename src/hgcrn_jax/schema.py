@@ -83,10 +83,9 @@ FIELDS: dict[str, Field] = {
 
 HOST_ONLY = tuple(k for k, f in FIELDS.items() if f.dtype == STR)  # kept on the host
 LABELS = ("target", "target_valid")  # what a forecast is scored against; never a model input
-# what a packed batch (``pipeline.pack``) carries for the loss alone, never a model input:
-# lane_rows (B, L) int32, the packed row of each scenario's lane slots (N_l where none),
-# through which the on-road term finds the lanes of a goal's own scene
-LOSS_ONLY = ("lane_rows",)
+# a packed batch (``pipeline.pack``) also carries lane_rows (B, L) int32, the packed row of
+# each scenario's lane slots (N_l where none): the way from an agent to the lane nodes of
+# its own scene, for the on-road term and for a decoder that reads the lanes
 
 
 def build_id(cfg: GraphConfig) -> str:
@@ -103,9 +102,8 @@ def empty_rows(cfg: GraphConfig, batch: int) -> dict[str, np.ndarray]:
 
 
 def model_inputs(arrays: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-    """The arrays a model may read: everything but the host-only strings, the labels and
-    what a packed batch carries for the loss alone."""
-    drop = {*HOST_ONLY, *LABELS, *LOSS_ONLY}
+    """The arrays a model may read: everything but the host-only strings and the labels."""
+    drop = {*HOST_ONLY, *LABELS}
     return {k: v for k, v in arrays.items() if k not in drop}
 
 

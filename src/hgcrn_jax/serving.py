@@ -26,7 +26,7 @@ from hgcrn_jax.config import Config, GraphConfig
 from hgcrn_jax.errors import CorruptFileError, MissingFileError, SchemaMismatchError
 from hgcrn_jax.pipeline import EdgeBudgets, full_budgets, pack
 
-ARTIFACT_VERSION = 2
+ARTIFACT_VERSION = 3  # 3: programs take lane_rows (a decoder may read the lanes)
 FILES = {
     "params": "params.npz",
     "config": "config.json",

@@ -16,6 +16,17 @@ Two are registered (``model.parts``) under the names ``model.decoder`` takes:
   see the current velocity must learn it back from features to extrapolate at all (the
   paper's decoder put the most probable goal at a third of the distance a car would
   actually drive). The branches see the agent's local velocity and heading besides H_P^0.
+- ``lanes``: ``anchored`` with each mode's goal anchored on the lane graph instead of
+  on the constant-velocity endpoint alone: mode k points, by a softmax over the lane
+  nodes of the agent's own scene and the constant-velocity endpoint (one more
+  candidate), at where it goes, and the goal head adds an offset to that point. A
+  goal placed by regression alone from the agent's embedding has to learn the shape of
+  every junction back from features; a pointer can put a mode on the lane the agent
+  turns into (the turning agents make half of the anchored decoder's endpoint error,
+  ``experiments/error_breakdown.py``). Each candidate's logit starts as its squared
+  distance from the constant-velocity endpoint (a learnt width per mode), so an
+  untrained pointer sits where ``anchored`` starts; a pair MLP of the agent's embedding,
+  the lane node's and their offset learns the rest.
 - ``smooth``: ``anchored`` with the path residual in a Bernstein basis of degree
   ``PATH_DEGREE`` that vanishes at both ends, instead of a free offset per step. A mode
   that winner-takes-all rarely trains then still draws a smooth path (free per-step
@@ -24,6 +35,8 @@ Two are registered (``model.parts``) under the names ``model.decoder`` takes:
 """
 
 from __future__ import annotations
+
+from typing import NamedTuple
 
 import flax.linen as nn
 import jax
@@ -98,16 +111,79 @@ class PaperDecoder(nn.Module):
         return traj / COORD_SCALE + pos[:, None, None], scores
 
 
+class Lanes(NamedTuple):
+    """The lane nodes a decoder may read: the encoder's final lane states and where the
+    nodes are, packed (``pipeline.pack``), and the packed row of each scene's lane slots."""
+
+    h: jax.Array  # (N_l, d) lane node states after the last snapshot
+    coord: jax.Array  # (N_l, 2) positions in 10 m units, scenario frame
+    mask: jax.Array  # (N_l,) real lane nodes
+    rows: jax.Array  # (B, L) packed row of each scene's lane slots; N_l where none
+
+
+class LaneAnchor(nn.Module):
+    """Each mode's anchor (N, K, 2) in the agent's frame, 10 m units: a softmax-weighted
+    mean over the candidates of its scene, its lane nodes and its constant-velocity
+    endpoint. Logits: -|c - cv|^2 / (2 w_k^2), w_k a learnt width per mode (10 m at the
+    start), plus a pair MLP of the agent, the lane node and their offset (zero at the
+    start); the constant-velocity endpoint's own logit is learnt from the agent alone."""
+
+    hidden: int
+    num_modes: int
+
+    @nn.compact
+    def __call__(self, x, pos, head, cv_end, lanes: Lanes) -> jax.Array:
+        """x (N, w) agent features, pos (N, 2) metres and head (N, 2) scenario frame,
+        cv_end (N, 2) local in 10 m units -> anchors (N, K, 2) local, 10 m units."""
+        d, K = self.hidden, self.num_modes
+        B, L = lanes.rows.shape
+        N = x.shape[0]
+        A = N // B
+        pad = lambda v: jnp.concatenate([v, jnp.zeros((1,) + v.shape[1:], v.dtype)])  # noqa: E731
+        lane_h = pad(lanes.h.astype(x.dtype))[lanes.rows]  # (B, L, d)
+        lane_xy = pad(lanes.coord)[lanes.rows] / COORD_SCALE  # (B, L, 2) metres
+        valid = pad(lanes.mask)[lanes.rows]  # (B, L); padding reads False
+        rel = lane_xy[:, None] - pos.reshape(B, A, 1, 2)  # (B, A, L, 2) metres
+        rel = _to_local(rel.reshape(N, L, 2) * COORD_SCALE, head)  # (N, L, 2) 10 m units
+        to_cv = rel - cv_end[:, None]  # (N, L, 2)
+        feats = jnp.concatenate([rel, to_cv, jnp.linalg.norm(to_cv, axis=-1, keepdims=True)], -1)
+        pair = nn.Dense(d, name="pair_agent")(x).reshape(B, A, 1, d)
+        pair = pair + nn.Dense(d, use_bias=False, name="pair_lane")(lane_h)[:, None]
+        pair = pair + nn.Dense(d, use_bias=False, name="pair_offset")(feats).reshape(B, A, L, d)
+        # zero-initialised: the untrained pointer follows the prior alone
+        zero = nn.initializers.zeros
+        learnt = nn.Dense(K, kernel_init=zero, name="pair_logit")(nn.relu(pair))
+        learnt = learnt.reshape(N, L, K)
+        cv_logit = nn.Dense(K, kernel_init=zero, name="cv_logit")(x)  # (N, K)
+        log_w = self.param("log_width", nn.initializers.zeros, (K,))  # width 10 m at start
+        prior = -jnp.sum(to_cv**2, -1, keepdims=True) / (2 * jnp.exp(2 * log_w))  # (N, L, K)
+        keep = jnp.broadcast_to(valid[:, None], (B, A, L)).reshape(N, L, 1)
+        logits = jnp.where(keep, learnt + prior, -1e9)
+        logits = jnp.concatenate([logits, cv_logit[:, None]], 1)  # (N, L + 1, K)
+        w = jax.nn.softmax(logits, axis=1)
+        cand = jnp.concatenate([rel, cv_end[:, None]], 1)  # (N, L + 1, 2)
+        return jnp.einsum("nlk,nlc->nkc", w, cand)
+
+
 class AnchoredDecoder(nn.Module):
     hidden: int
     num_modes: int
     num_future: int
     path_degree: int = 0  # 0: a free residual per step; n: a Bernstein basis of degree n
+    lane_goals: bool = False  # anchor each mode's goal on the lane graph (``LaneAnchor``)
+
+    @property
+    def reads_lanes(self) -> bool:
+        """Whether the model must pass the lane nodes (``lanes``) to this decoder."""
+        return self.lane_goals
 
     @nn.compact
-    def __call__(self, h: jax.Array, agent_state: jax.Array) -> tuple[jax.Array, jax.Array]:
-        """h (N, d), agent_state (N, 6) of the last snapshot -> trajectories (N, K, F, 2)
-        in metres in the scenario frame, scores (N, K)."""
+    def __call__(
+        self, h: jax.Array, agent_state: jax.Array, lanes: Lanes | None = None
+    ) -> tuple[jax.Array, jax.Array]:
+        """h (N, d), agent_state (N, 6) of the last snapshot (and with ``lane_goals`` the
+        lane nodes, N = B * A) -> trajectories (N, K, F, 2) in metres in the scenario
+        frame, scores (N, K)."""
         d, K, F = self.hidden, self.num_modes, self.num_future
         pos, head, vel = current_state(agent_state)
         v_loc = _to_local(vel, head)  # (N, 2) m/s: forward and lateral speed
@@ -115,7 +191,17 @@ class AnchoredDecoder(nn.Module):
         cv = v_loc[:, None, :] * t[None, :, None] * COORD_SCALE  # (N, F, 2) in 10 m units
         kin = jnp.concatenate([v_loc * COORD_SCALE, head], -1)  # what a local decoder needs
         x = jnp.concatenate([h, kin], -1)
-        goals = cv[:, None, -1] + MLP((d, d, K * 2), name="goal_head")(x).reshape(-1, K, 2)
+        if self.lane_goals:
+            if lanes is None:
+                raise ValueError("a decoder with lane_goals needs the lane nodes (lanes=)")
+            anchor = LaneAnchor(d, K, name="lane_anchor")(x, pos, head, cv[:, -1], lanes)
+            xk = jnp.broadcast_to(x[:, None], (x.shape[0], K, x.shape[-1]))
+            mode = jnp.broadcast_to(jnp.eye(K, dtype=x.dtype), (x.shape[0], K, K))
+            # offsets start within a metre or so: the pointer places the untrained goals
+            off = MLP((d, d, 2), last_scale=1e-2, name="goal_head")(xk, mode, anchor)
+            goals = anchor + off
+        else:
+            goals = cv[:, None, -1] + MLP((d, d, K * 2), name="goal_head")(x).reshape(-1, K, 2)
         goal_emb = MLP((d,), final_act=True, name="goal_embed")(goals)
         xk = jnp.broadcast_to(x[:, None], (x.shape[0], K, x.shape[-1]))
         z = jnp.concatenate([xk, goal_emb], -1)

@@ -25,6 +25,7 @@ import jax.numpy as jnp
 
 from hgcrn_jax.config import GraphConfig, ModelConfig
 from hgcrn_jax.model import registry
+from hgcrn_jax.model.decoder import Lanes
 from hgcrn_jax.model.graph_batch import Edges, GraphBatch, make_graph_batch
 from hgcrn_jax.model.hetero_conv import relation_edges
 from hgcrn_jax.model.precision import cast_floats
@@ -149,6 +150,10 @@ class HGCRN(nn.Module):
 
         decoder = self.part("decoder")(d, cfg.num_modes, self.graph.num_future, name="decoder")
         h_a = h_a.astype(jnp.promote_types(h_a.dtype, jnp.float32))
-        traj, scores = decoder(h_a, g32.agent_state[-1])  # (N_a, K, F, 2) metres, scene frame
+        if getattr(decoder, "reads_lanes", False):  # a decoder that reads the lane nodes
+            lanes = Lanes(h_l, g32.lane_coord, g32.lane_mask, batch["lane_rows"])
+            traj, scores = decoder(h_a, g32.agent_state[-1], lanes)
+        else:
+            traj, scores = decoder(h_a, g32.agent_state[-1])  # (N_a, K, F, 2) m, scene frame
         K, F = cfg.num_modes, self.graph.num_future
         return traj.reshape(B, A, K, F, 2), scores.reshape(B, A, K)

@@ -57,18 +57,22 @@ class PartsDense(nn.Module):
 class MLP(nn.Module):
     """Linear layers with ReLU between them (none after the last unless ``final_act``);
     with ``norm``, a LayerNorm before each ReLU. The input may be given as several parts
-    (the pieces of a concatenation; see ``PartsDense``)."""
+    (the pieces of a concatenation; see ``PartsDense``). ``last_scale`` < 1 starts the
+    output near zero (the last layer's weights drawn with variance scale ``last_scale``)."""
 
     features: Sequence[int]
     final_act: bool = False
     norm: bool = False
+    last_scale: float = 1.0  # the last layer's initial weights scaled by this
 
     @nn.compact
     def __call__(self, *x: Part) -> Array:
         y = PartsDense(self.features[0], name="Dense_0")(*x)
+        last = nn.initializers.variance_scaling(self.last_scale, "fan_in", "truncated_normal")
         for i, f in enumerate(self.features):
             if i > 0:
-                y = nn.Dense(f, name=f"Dense_{i}")(y)
+                init = last if i + 1 == len(self.features) else nn.initializers.lecun_normal()
+                y = nn.Dense(f, kernel_init=init, name=f"Dense_{i}")(y)
             if i + 1 < len(self.features) or self.final_act:
                 if self.norm:
                     y = nn.LayerNorm(dtype=y.dtype, name=f"LayerNorm_{i}")(y)

@@ -26,6 +26,8 @@ Parts and the interface each must have:
 - ``map_encoder``: ``(hidden, num_layers)``, ``(lane_feat, lane_mask, relations) -> h``;
 - ``motion_encoder``: ``(hidden, local)``, ``(state, type, disp, valid) -> M (P, N, d)``;
 - ``decoder``: ``(hidden, num_modes, num_future)``, ``(h, agent_state) -> (traj, scores)``;
+  one whose instance has ``reads_lanes`` True is called with the lane nodes as well,
+  ``(h, agent_state, lanes)`` (``decoder.Lanes``);
 - ``loss``: ``loss(traj, scores, batch, train_cfg, lane_radius) -> (total, parts)``.
 """
 
