@@ -1,6 +1,6 @@
 """Goal-based decoders (section V-D): goal, regression and score branches (MLPs).
 
-Two are registered (``model.parts``) under the names ``model.decoder`` takes:
+Four are registered (``model.parts``) under the names ``model.decoder`` takes:
 
 - ``paper``: the paper's decoder as written. The goal branch maps H_P^0 to K goals, as
   offsets from the agent's current position along the scenario frame's axes; the
@@ -25,8 +25,8 @@ Two are registered (``model.parts``) under the names ``model.decoder`` takes:
   turns into (the turning agents make half of the anchored decoder's endpoint error,
   ``experiments/error_breakdown.py``). Each candidate's logit starts as its squared
   distance from the constant-velocity endpoint (a learnt width per mode), so an
-  untrained pointer sits where ``anchored`` starts; a pair MLP of the agent's embedding,
-  the lane node's and their offset learns the rest.
+  untrained pointer sits near that endpoint, pulled towards the lane nodes around it; a
+  pair MLP of the agent's embedding, the lane node's and their offset learns the rest.
 - ``smooth``: ``anchored`` with the path residual in a Bernstein basis of degree
   ``PATH_DEGREE`` that vanishes at both ends, instead of a free offset per step. A mode
   that winner-takes-all rarely trains then still draws a smooth path (free per-step
