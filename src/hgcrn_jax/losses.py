@@ -18,6 +18,7 @@ import jax
 import jax.numpy as jnp
 
 from hgcrn_jax.config import TrainConfig
+from hgcrn_jax.model.ops import gather
 from hgcrn_jax.scenario import DYNAMIC_OBJECT_TYPES, ROAD_USERS
 
 
@@ -152,14 +153,8 @@ def scene_lane_distance(goals: jax.Array, batch: dict[str, jax.Array]) -> jax.Ar
     B, A, K = goals.shape[:3]
     rows = batch["lane_rows"]  # (B, L) packed row of each lane slot, N_l where none
     has = rows < batch["lane_coord"].shape[0]
-    a = jnp.take(
-        batch["lane_coord"] - 0.5 * batch["lane_feat"][:, 2:4],
-        rows,
-        axis=0,
-        mode="fill",
-        fill_value=0.0,
-    )  # (B, L, 2) segment starts
-    ab = jnp.take(batch["lane_feat"][:, 2:4], rows, axis=0, mode="fill", fill_value=0.0)
+    a = gather(batch["lane_coord"] - 0.5 * batch["lane_feat"][:, 2:4], rows)  # (B, L, 2) starts
+    ab = gather(batch["lane_feat"][:, 2:4], rows)
     p = goals.reshape(B, A * K, 2)
 
     def dist2(p, a, ab):  # x and y apart (no trailing axis of 2): 8x faster on XLA's CPU

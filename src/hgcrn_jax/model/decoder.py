@@ -44,6 +44,7 @@ import jax.numpy as jnp
 
 from hgcrn_jax.model.graph_batch import COORD_SCALE
 from hgcrn_jax.model.layers import MLP
+from hgcrn_jax.model.ops import gather
 from hgcrn_jax.scenario import STEP_S
 
 PATH_DEGREE = 8
@@ -139,10 +140,10 @@ class LaneAnchor(nn.Module):
         B, L = lanes.rows.shape
         N = x.shape[0]
         A = N // B
-        pad = lambda v: jnp.concatenate([v, jnp.zeros((1,) + v.shape[1:], v.dtype)])  # noqa: E731
-        lane_h = pad(lanes.h.astype(x.dtype))[lanes.rows]  # (B, L, d)
-        lane_xy = pad(lanes.coord)[lanes.rows] / COORD_SCALE  # (B, L, 2) metres
-        valid = pad(lanes.mask)[lanes.rows]  # (B, L); padding reads False
+        # each scene's own lane slots; empty slots (row N_l) read zeros and False
+        lane_h = gather(lanes.h.astype(x.dtype), lanes.rows)  # (B, L, d)
+        lane_xy = gather(lanes.coord, lanes.rows) / COORD_SCALE  # (B, L, 2) metres
+        valid = gather(lanes.mask, lanes.rows)  # (B, L)
         rel = lane_xy[:, None] - pos.reshape(B, A, 1, 2)  # (B, A, L, 2) metres
         rel = _to_local(rel.reshape(N, L, 2) * COORD_SCALE, head)  # (N, L, 2) 10 m units
         to_cv = rel - cv_end[:, None]  # (N, L, 2)
@@ -191,11 +192,11 @@ class AnchoredDecoder(nn.Module):
         cv = v_loc[:, None, :] * t[None, :, None] * COORD_SCALE  # (N, F, 2) in 10 m units
         kin = jnp.concatenate([v_loc * COORD_SCALE, head], -1)  # what a local decoder needs
         x = jnp.concatenate([h, kin], -1)
+        xk = jnp.broadcast_to(x[:, None], (x.shape[0], K, x.shape[-1]))
         if self.lane_goals:
             if lanes is None:
                 raise ValueError("a decoder with lane_goals needs the lane nodes (lanes=)")
             anchor = LaneAnchor(d, K, name="lane_anchor")(x, pos, head, cv[:, -1], lanes)
-            xk = jnp.broadcast_to(x[:, None], (x.shape[0], K, x.shape[-1]))
             mode = jnp.broadcast_to(jnp.eye(K, dtype=x.dtype), (x.shape[0], K, K))
             # offsets start within a metre or so: the pointer places the untrained goals
             off = MLP((d, d, 2), last_scale=1e-2, name="goal_head")(xk, mode, anchor)
@@ -203,7 +204,6 @@ class AnchoredDecoder(nn.Module):
         else:
             goals = cv[:, None, -1] + MLP((d, d, K * 2), name="goal_head")(x).reshape(-1, K, 2)
         goal_emb = MLP((d,), final_act=True, name="goal_embed")(goals)
-        xk = jnp.broadcast_to(x[:, None], (x.shape[0], K, x.shape[-1]))
         z = jnp.concatenate([xk, goal_emb], -1)
         if self.path_degree:
             n = self.path_degree - 1

@@ -63,7 +63,7 @@ class MLP(nn.Module):
     features: Sequence[int]
     final_act: bool = False
     norm: bool = False
-    last_scale: float = 1.0  # the last layer's initial weights scaled by this
+    last_scale: float = 1.0  # the last layer's initial weights scaled by this (2+ layers)
 
     @nn.compact
     def __call__(self, *x: Part) -> Array:

@@ -13,7 +13,8 @@ import jax.numpy as jnp
 
 
 def gather(h: jax.Array, idx: jax.Array) -> jax.Array:
-    """h (N, d), idx (E,) -> (E, d); out-of-range (padding) rows are zeros."""
+    """h (N, d), idx (E,) -> (E, d) (any index shape: idx (B, L) -> (B, L, d));
+    out-of-range (padding) rows are zeros (False for a boolean h)."""
     return jnp.take(h, idx, axis=0, mode="fill", fill_value=0)
 
 
