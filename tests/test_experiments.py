@@ -154,3 +154,41 @@ def test_the_error_breakdown_reports_a_trained_run(trained_run, tiny_processed, 
     assert breakdown_main([*argv, "--out", str(out)]) == 0
     md = out.read_text()
     assert f"--checkpoint {trained_run}" in md and f"| {trained_run} | turns |" in md
+
+
+def test_the_lane_candidate_ranks_of_hand_made_agents():
+    """On the straight road: an agent that keeps its speed ends next to the lane node
+    nearest its constant-velocity endpoint (rank 1); one that stops halfway needs more of
+    the nodes nearest that endpoint; one whose endpoint is far from every lane has none."""
+    from scenes import moving_agents, scenario, straight_road
+
+    from experiments.lane_candidates import scene_ranks
+    from hgcrn_jax.config import preset
+    from hgcrn_jax.graph.build import build_graph
+
+    cfg = preset("tiny").graph
+    pos = moving_agents([[-50, 0], [-50, 0], [-50, 0]], [5.0, 5.0, 5.0])  # now at x -25.5
+    t = np.arange(1, pos.shape[1] - 49) * 0.1
+    pos[1, 50:, 0] = pos[1, 49, 0] + 5.0 * t - 5.0 / 12.0 * t**2  # brakes to a stop at -10.5
+    pos[2, 50:, 1] = np.linspace(0, 40, len(t))  # drives off the road to the north
+    a, _ = build_graph(scenario(pos), straight_road(), cfg)
+    a["agent_scored"][:] = a["agent_mask"]
+    ranks = scene_ranks(a, cfg.horizon_s, focal_only=False, by="endpoint")
+    assert ranks[0] == 1 and ranks[2] == 0, ranks
+    n_lanes = int(a["lane_mask"].sum())
+    assert 1 < ranks[1] <= n_lanes, ranks
+    assert scene_ranks(a, cfg.horizon_s, focal_only=True, by="endpoint") == ranks[:1]
+
+
+def test_the_lane_candidates_report_reads_a_real_scene(av2_sample_dir, tmp_path):
+    from experiments.lane_candidates import COUNTS, main
+
+    out = tmp_path / "lc.md"
+    assert main(["--data", str(av2_sample_dir.parent), "--out", str(out)]) == 0
+    rows = [r for r in out.read_text().splitlines() if r.startswith("| av2 | embedded")]
+    assert len(rows) == 4  # focal and scored agents, two orderings
+    for r in rows:
+        cells = r.strip("|").split("|")
+        assert len(cells) == 5 + len(COUNTS)
+        shares = [float(c) for c in cells[4 : 4 + len(COUNTS)]]
+        assert shares == sorted(shares) and all(0 <= x <= 1 for x in shares)

@@ -461,6 +461,7 @@ def test_non_finite_loss_stops_with_the_step_and_no_checkpoint(tiny_processed, t
         "model.gate=max",
         "model.decoder=paper",
         "model.decoder=lanes",
+        "model.decoder=lanes model.lane_candidates=16",
         "model.local_motion=false",
     ],
 )
@@ -468,7 +469,7 @@ def test_ablation_variants_run(trainer_and_data, switch):
     from hgcrn_jax.model.hgcrn import HGCRN
 
     _, data, budgets = trainer_and_data
-    cfg = override(SMALL, [switch])
+    cfg = override(SMALL, switch.split())
     model = HGCRN(cfg.model, cfg.graph)
     batch = _batch(data, budgets)
     params = jax.jit(model.init)(jax.random.key(0), batch)
@@ -484,7 +485,7 @@ def test_ablation_variants_run(trainer_and_data, switch):
         assert set(p["motion_encoder"]) == {"state_embed"}
     if switch == "model.num_gcm_layers=0":
         assert "encoder" not in p and "static" not in p
-    if switch == "model.decoder=lanes":
+    if switch.startswith("model.decoder=lanes"):
         assert "lane_anchor" in p["decoder"]
 
 
@@ -960,6 +961,43 @@ def test_lane_goals_point_at_the_lanes_of_the_agents_own_scene():
     w = np.exp(logit - logit.max(1, keepdims=True))
     w /= w.sum(1, keepdims=True)
     np.testing.assert_allclose(goals[:, 0], np.einsum("nl,nlc->nc", w, cand), atol=1e-3)
+
+
+def test_lane_candidates_keep_the_real_nodes_nearest_the_cv_endpoint():
+    """model.lane_candidates=C: with a flat prior and the goal offsets zeroed, each anchor
+    is the plain mean of the C real lane nodes of its scene nearest its constant-velocity
+    endpoint and that endpoint (an empty or masked node is never one of them); with C at
+    least the scene's count of real nodes the forecast is that of every node (C = 0)."""
+    from hgcrn_jax.model.graph_batch import COORD_SCALE
+    from hgcrn_jax.model.registry import get
+
+    rng = np.random.default_rng(5)
+    B, A, L, d, K, F, C = 2, 3, 9, 8, 2, 60, 3
+    h, state, lanes = _lane_scene(rng, B, A, L, d)
+    lanes = lanes._replace(mask=lanes.mask.at[0].set(False))  # scene 0's first node
+    dec = get("decoder", "lanes")(d, K, F)
+    params = dec.init(jax.random.key(0), h, state, lanes)
+    p = jax.tree.map(lambda x: x, params)
+    p["params"]["goal_head"] = jax.tree.map(jnp.zeros_like, p["params"]["goal_head"])
+    p["params"]["lane_anchor"]["log_width"] = jnp.full((K,), 20.0)  # a flat prior
+    traj, _ = dec.apply(p, h, state, lanes._replace(candidates=C))
+    s = np.asarray(state)
+    xy = np.asarray(lanes.coord).reshape(B, L - 1, 2) / COORD_SCALE
+    real = np.asarray(lanes.mask).reshape(B, L - 1)
+    cv_end = s[:, :2] / COORD_SCALE + 6.0 * s[:, 2:4]
+    for n in range(B * A):
+        nodes = xy[n // A][real[n // A]]
+        near = nodes[np.argsort(np.linalg.norm(nodes - cv_end[n], axis=-1))[:C]]
+        want = (near.sum(0) + cv_end[n]) / (C + 1)
+        np.testing.assert_allclose(np.asarray(traj[n, :, -1]), [want] * K, atol=1e-3)
+    # every real node kept: the same forecast as the unrestricted pointer, trained weights
+    trained = jax.tree.map(lambda x: x + 0.1 * jnp.ones_like(x), params)
+    full, full_s = dec.apply(trained, h, state, lanes)
+    some, some_s = dec.apply(trained, h, state, lanes._replace(candidates=L - 1))
+    np.testing.assert_allclose(np.asarray(some), np.asarray(full), atol=1e-4)
+    np.testing.assert_allclose(np.asarray(some_s), np.asarray(full_s), atol=1e-4)
+    with pytest.raises(ValueError, match="model.lane_candidates=-1 must be >= 0"):
+        override(SMALL, ["model.lane_candidates=-1"])
 
 
 def test_switches_a_variant_would_ignore_are_refused():

@@ -130,6 +130,12 @@ class ModelConfig:
     # anchored (agent frame, constant-velocity prior) | smooth (anchored, paths in a
     # Bernstein basis) | paper
     decoder: str = "anchored"
+    # decoder=lanes: how many lane nodes of its scene each agent's goal pointer weighs,
+    # the nearest its constant-velocity endpoint (0, or at least graph.max_lanes: all).
+    # It bounds the decoder's memory at the av2 preset's 1664 lane slots; 512 kept a
+    # node near the true endpoint of every agent that had one in 300 embedded val scenes
+    # (experiments/results/lane_candidates.md). Below the tiny preset's 384 slots: all
+    lane_candidates: int = 512
     dynamic: bool = True  # False: HeteroGCN-static (one topology, the last snapshot's)
     recurrent: bool = True  # False: a GCM of its own per snapshot (no parameter sharing)
     norm: str = "nodes"  # LayerNorm placement: nodes | all | none (see model.hetero_conv)
@@ -148,6 +154,8 @@ class ModelConfig:
 
     def __post_init__(self) -> None:
         _check_choices("model", self)
+        if self.lane_candidates < 0:
+            raise ValueError(f"model.lane_candidates={self.lane_candidates} must be >= 0")
         # switches that would be silently ignored by the variant asked for
         if not self.dynamic and not self.recurrent:
             raise ValueError(

@@ -114,20 +114,24 @@ class PaperDecoder(nn.Module):
 
 class Lanes(NamedTuple):
     """The lane nodes a decoder may read: the encoder's final lane states and where the
-    nodes are, packed (``pipeline.pack``), and the packed row of each scene's lane slots."""
+    nodes are, packed (``pipeline.pack``), the packed row of each scene's lane slots, and
+    how many of its scene's nodes each agent may consider (``model.lane_candidates``)."""
 
     h: jax.Array  # (N_l, d) lane node states after the last snapshot
     coord: jax.Array  # (N_l, 2) positions in 10 m units, scenario frame
     mask: jax.Array  # (N_l,) real lane nodes
     rows: jax.Array  # (B, L) packed row of each scene's lane slots; N_l where none
+    candidates: int = 0  # the C nodes nearest each agent's CV endpoint; 0: all L
 
 
 class LaneAnchor(nn.Module):
     """Each mode's anchor (N, K, 2) in the agent's frame, 10 m units: a softmax-weighted
-    mean over the candidates of its scene, its lane nodes and its constant-velocity
-    endpoint. Logits: -|c - cv|^2 / (2 w_k^2), w_k a learnt width per mode (10 m at the
-    start), plus a pair MLP of the agent, the lane node and their offset (zero at the
-    start); the constant-velocity endpoint's own logit is learnt from the agent alone."""
+    mean over the candidates of its scene, its lane nodes (or the ``lanes.candidates``
+    nearest its constant-velocity endpoint) and that endpoint. Logits: -|c - cv|^2 /
+    (2 w_k^2), w_k a learnt width per mode (10 m at the start), plus a pair MLP of the
+    agent, the lane node and their offset (zero at the start); the constant-velocity
+    endpoint's own logit is learnt from the agent alone. The pair MLP's (N, C, hidden)
+    tensor is the decoder's largest: the restriction bounds it by C instead of L."""
 
     hidden: int
     num_modes: int
@@ -146,23 +150,33 @@ class LaneAnchor(nn.Module):
         valid = gather(lanes.mask, lanes.rows)  # (B, L)
         rel = lane_xy[:, None] - pos.reshape(B, A, 1, 2)  # (B, A, L, 2) metres
         rel = _to_local(rel.reshape(N, L, 2) * COORD_SCALE, head)  # (N, L, 2) 10 m units
-        to_cv = rel - cv_end[:, None]  # (N, L, 2)
+        keep = jnp.broadcast_to(valid[:, None], (B, A, L)).reshape(N, L)
+        lane_term = nn.Dense(d, use_bias=False, name="pair_lane")(lane_h)  # (B, L, d)
+        C = lanes.candidates
+        if 0 < C < L:  # the C real nodes nearest each agent's CV endpoint (N, C)
+            d2 = jnp.where(keep, jnp.sum((rel - cv_end[:, None]) ** 2, -1), jnp.inf)
+            _, idx = jax.lax.top_k(-jax.lax.stop_gradient(d2), C)
+            rel = jnp.take_along_axis(rel, idx[..., None], 1)  # (N, C, 2)
+            keep = jnp.take_along_axis(keep, idx, 1)
+            scene = jnp.arange(N) // A
+            lane_term = lane_term.reshape(B * L, d)[scene[:, None] * L + idx]  # (N, C, d)
+        else:
+            C = L
+            lane_term = jnp.broadcast_to(lane_term[:, None], (B, A, L, d)).reshape(N, L, d)
+        to_cv = rel - cv_end[:, None]  # (N, C, 2)
         feats = jnp.concatenate([rel, to_cv, jnp.linalg.norm(to_cv, axis=-1, keepdims=True)], -1)
-        pair = nn.Dense(d, name="pair_agent")(x).reshape(B, A, 1, d)
-        pair = pair + nn.Dense(d, use_bias=False, name="pair_lane")(lane_h)[:, None]
-        pair = pair + nn.Dense(d, use_bias=False, name="pair_offset")(feats).reshape(B, A, L, d)
+        pair = nn.Dense(d, name="pair_agent")(x)[:, None] + lane_term
+        pair = pair + nn.Dense(d, use_bias=False, name="pair_offset")(feats)  # (N, C, d)
         # zero-initialised: the untrained pointer follows the prior alone
         zero = nn.initializers.zeros
-        learnt = nn.Dense(K, kernel_init=zero, name="pair_logit")(nn.relu(pair))
-        learnt = learnt.reshape(N, L, K)
+        learnt = nn.Dense(K, kernel_init=zero, name="pair_logit")(nn.relu(pair))  # (N, C, K)
         cv_logit = nn.Dense(K, kernel_init=zero, name="cv_logit")(x)  # (N, K)
         log_w = self.param("log_width", nn.initializers.zeros, (K,))  # width 10 m at start
-        prior = -jnp.sum(to_cv**2, -1, keepdims=True) / (2 * jnp.exp(2 * log_w))  # (N, L, K)
-        keep = jnp.broadcast_to(valid[:, None], (B, A, L)).reshape(N, L, 1)
-        logits = jnp.where(keep, learnt + prior, -1e9)
-        logits = jnp.concatenate([logits, cv_logit[:, None]], 1)  # (N, L + 1, K)
+        prior = -jnp.sum(to_cv**2, -1, keepdims=True) / (2 * jnp.exp(2 * log_w))  # (N, C, K)
+        logits = jnp.where(keep[..., None], learnt + prior, -1e9)
+        logits = jnp.concatenate([logits, cv_logit[:, None]], 1)  # (N, C + 1, K)
         w = jax.nn.softmax(logits, axis=1)
-        cand = jnp.concatenate([rel, cv_end[:, None]], 1)  # (N, L + 1, 2)
+        cand = jnp.concatenate([rel, cv_end[:, None]], 1)  # (N, C + 1, 2)
         return jnp.einsum("nlk,nlc->nkc", w, cand)
 
 

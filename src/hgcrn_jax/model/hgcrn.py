@@ -151,7 +151,9 @@ class HGCRN(nn.Module):
         decoder = self.part("decoder")(d, cfg.num_modes, self.graph.num_future, name="decoder")
         h_a = h_a.astype(jnp.promote_types(h_a.dtype, jnp.float32))
         if getattr(decoder, "reads_lanes", False):  # a decoder that reads the lane nodes
-            lanes = Lanes(h_l, g32.lane_coord, g32.lane_mask, batch["lane_rows"])
+            lanes = Lanes(
+                h_l, g32.lane_coord, g32.lane_mask, batch["lane_rows"], cfg.lane_candidates
+            )
             traj, scores = decoder(h_a, g32.agent_state[-1], lanes)
         else:
             traj, scores = decoder(h_a, g32.agent_state[-1])  # (N_a, K, F, 2) m, scene frame

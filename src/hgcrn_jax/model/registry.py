@@ -27,7 +27,8 @@ Parts and the interface each must have:
 - ``motion_encoder``: ``(hidden, local)``, ``(state, type, disp, valid) -> M (P, N, d)``;
 - ``decoder``: ``(hidden, num_modes, num_future)``, ``(h, agent_state) -> (traj, scores)``;
   one whose instance has ``reads_lanes`` True is called with the lane nodes as well,
-  ``(h, agent_state, lanes)`` (``decoder.Lanes``);
+  ``(h, agent_state, lanes)`` (``decoder.Lanes``: the lane nodes, and how many of
+  them each agent may weigh, ``model.lane_candidates``);
 - ``loss``: ``loss(traj, scores, batch, train_cfg, lane_radius) -> (total, parts)``.
 """
 
