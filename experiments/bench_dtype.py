@@ -11,17 +11,13 @@ Use ``--data`` preprocessed at ``--preset`` (the av2 preset needs its own shards
 from __future__ import annotations
 
 import argparse
-import time
 from pathlib import Path
 
-import jax
 import numpy as np
 
+from experiments.bench_variants import time_alternately, val_batches
 from experiments.report import write
 from hgcrn_jax.config import override, preset
-from hgcrn_jax.pipeline import fit_edge_budgets, full_budgets, pack, take
-from hgcrn_jax.shards import load_split
-from hgcrn_jax.training import Trainer
 
 DTYPES = ("float32", "bfloat16")
 
@@ -35,38 +31,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rounds", type=int, default=5)
     args = ap.parse_args(argv)
     base = override(preset(args.preset), [f"train.batch_size={args.batch}"])
-    data = load_split(args.data / "val", base.graph, base.graph_hash())
-    budgets = fit_edge_budgets(data, args.batch)
-    n = len(data["agent_mask"]) // args.batch
-    batches = [
-        pack(take(data, np.arange(i * args.batch, (i + 1) * args.batch)), budgets)
-        for i in range(min(n, args.steps))
-    ]
-    one = take(data, np.arange(1))
-    single = pack(one, full_budgets(one, 1))
-    setups = {}
-    for dt in DTYPES:
-        trainer = Trainer(override(base, [f"model.dtype={dt}"]), 10_000)
-        state = trainer.init(batches[0])
-        state, parts = trainer.train_step(state, batches[0])  # compile
-        jax.block_until_ready((parts, trainer.predict(state["params"], single)))
-        setups[dt] = [trainer, state]
-    step = {dt: [] for dt in DTYPES}
-    infer = {dt: [] for dt in DTYPES}
-    for r in range(args.rounds):
-        for dt in DTYPES if r % 2 == 0 else DTYPES[::-1]:
-            trainer, state = setups[dt]
-            t = time.perf_counter()
-            for b in batches:
-                state, parts = trainer.train_step(state, b)
-            jax.block_until_ready(parts)
-            step[dt].append((time.perf_counter() - t) / len(batches))
-            setups[dt][1] = state
-            t = time.perf_counter()
-            for _ in range(10):
-                out = trainer.predict(state["params"], single)
-            jax.block_until_ready(out)
-            infer[dt].append((time.perf_counter() - t) / 10)
+    batches, single = val_batches(args.data, base, args.batch, args.steps)
+    configs = {dt: override(base, [f"model.dtype={dt}"]) for dt in DTYPES}
+    step, infer = time_alternately(configs, batches, single, args.rounds)
     ratio = np.array(step["float32"]) / np.array(step["bfloat16"])
     iratio = np.array(infer["float32"]) / np.array(infer["bfloat16"])
     rows = [
