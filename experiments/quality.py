@@ -59,6 +59,11 @@ STEPS: list[tuple[str, str, str] | tuple[str, str, str, str]] = [
         "top_mode",
     ),
     (
+        "lane_candidates",
+        "model.lane_candidates=128",
+        "lane_goals + the pointer weighs the 128 lane nodes nearest the CV endpoint, not all",
+    ),
+    (
         "road_all",
         "train.road_lanes=all",
         "top_mode + the on-road term against every lane piece of the crop, not the reachable",
@@ -74,6 +79,7 @@ PAPER = [  # every default the rows below change, set back to the paper's
     "train.lambda_road=0",
     "train.road_lanes=reachable",
     "model.top_mode=probability",
+    "model.lane_candidates=0",
 ]
 
 
@@ -235,7 +241,8 @@ def main(argv: list[str] | None = None) -> int:
         "`backwards_modes`: the share of modes of moving agents that end behind the "
         "agent's current position (`metrics`). The rows up to smooth_paths rank modes by "
         "probability; top_mode builds on road (smooth_paths measured worse) and is the "
-        f"default recipe ({DEFAULT_ROW}); lane_goals and road_all each build on top_mode.",
+        f"default recipe ({DEFAULT_ROW}); lane_goals and road_all each build on top_mode, "
+        "lane_candidates on lane_goals.",
         "",
     ]
     everyone = [r for rs in results.values() for r in rs]
