@@ -13,9 +13,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-import numpy as np
-
-from experiments.bench_variants import time_alternately, val_batches
+from experiments.bench_variants import summary, time_alternately, val_batches
 from experiments.report import write
 from hgcrn_jax.config import override, preset
 
@@ -34,26 +32,18 @@ def main(argv: list[str] | None = None) -> int:
     batches, single = val_batches(args.data, base, args.batch, args.steps)
     configs = {dt: override(base, [f"model.dtype={dt}"]) for dt in DTYPES}
     step, infer = time_alternately(configs, batches, single, args.rounds)
-    ratio = np.array(step["float32"]) / np.array(step["bfloat16"])
-    iratio = np.array(infer["float32"]) / np.array(infer["bfloat16"])
-    rows = [
-        {
-            "dtype": dt,
-            "train step ms (median)": 1e3 * float(np.median(step[dt])),
-            "batch-1 ms (median)": 1e3 * float(np.median(infer[dt])),
-            "rounds": args.rounds,
-        }
-        for dt in DTYPES
-    ]
+    # the speedup of bf16 is float32's time over bf16's
+    rows, ratio = summary(step, infer, "bfloat16", "float32", "dtype", args)
+    rows = rows[::-1]
     extra = {
-        "speedup of bf16, train step (mean, std)": [float(ratio.mean()), float(ratio.std())],
-        "speedup of bf16, batch 1 (mean, std)": [float(iratio.mean()), float(iratio.std())],
+        "speedup of bf16, train step (mean, std)": ratio["train step"],
+        "speedup of bf16, batch 1 (mean, std)": ratio["batch 1"],
         "preset": args.preset,
         "batch": args.batch,
     }
     write(f"dtype_{args.preset}", rows, list(rows[0]), extra)
-    print(f"bf16 speedup, train step: {ratio.mean():.3f} +- {ratio.std():.3f}")
-    print(f"bf16 speedup, batch 1:    {iratio.mean():.3f} +- {iratio.std():.3f}")
+    print("bf16 speedup, train step: {:.3f} +- {:.3f}".format(*ratio["train step"]))
+    print("bf16 speedup, batch 1:    {:.3f} +- {:.3f}".format(*ratio["batch 1"]))
     return 0
 
 

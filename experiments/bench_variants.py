@@ -71,6 +71,27 @@ def time_alternately(
     return step, infer
 
 
+def summary(
+    step: dict[str, list[float]], infer: dict[str, list[float]], a: str, b: str, key: str, args
+) -> tuple[list[dict], dict[str, list[float]]]:
+    """The table rows of ``time_alternately``'s timings (medians, in ms) and the ratio
+    b / a per round (mean, std) for the train step and batch 1."""
+    rows = [
+        {
+            key: name,
+            "train step ms (median)": 1e3 * float(np.median(step[name])),
+            "batch-1 ms (median)": 1e3 * float(np.median(infer[name])),
+            "rounds": args.rounds,
+        }
+        for name in (a, b)
+    ]
+    ratios = {}
+    for what, t in (("train step", step), ("batch 1", infer)):
+        r = np.array(t[b]) / np.array(t[a])
+        ratios[what] = [float(r.mean()), float(r.std())]
+    return rows, ratios
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--a", nargs="+", required=True, help="--set overrides of side A")
@@ -86,20 +107,10 @@ def main(argv: list[str] | None = None) -> int:
     a, b = " ".join(args.a), " ".join(args.b)
     configs = {a: override(base, args.a), b: override(base, args.b)}
     step, infer = time_alternately(configs, batches, single, args.rounds)
-    ratio = np.array(step[b]) / np.array(step[a])
-    iratio = np.array(infer[b]) / np.array(infer[a])
-    rows = [
-        {
-            "variant": name,
-            "train step ms (median)": 1e3 * float(np.median(step[name])),
-            "batch-1 ms (median)": 1e3 * float(np.median(infer[name])),
-            "rounds": args.rounds,
-        }
-        for name in configs
-    ]
+    rows, ratio = summary(step, infer, a, b, "variant", args)
     extra = {
-        "time of B over A, train step (mean, std)": [float(ratio.mean()), float(ratio.std())],
-        "time of B over A, batch 1 (mean, std)": [float(iratio.mean()), float(iratio.std())],
+        "time of B over A, train step (mean, std)": ratio["train step"],
+        "time of B over A, batch 1 (mean, std)": ratio["batch 1"],
         "preset": args.preset,
         "batch": args.batch,
     }
@@ -109,8 +120,16 @@ def main(argv: list[str] | None = None) -> int:
             f"{row['variant']}: step {row['train step ms (median)']:.0f} ms, "
             f"batch 1 {row['batch-1 ms (median)']:.1f} ms"
         )
-    print(f"B / A, train step: {ratio.mean():.3f} +- {ratio.std():.3f}")
-    print(f"B / A, batch 1:    {iratio.mean():.3f} +- {iratio.std():.3f}")
+    print(
+        "B / A, train step: {:.3f} +- {:.3f}".format(
+            *extra["time of B over A, train step (mean, std)"]
+        )
+    )
+    print(
+        "B / A, batch 1:    {:.3f} +- {:.3f}".format(
+            *extra["time of B over A, batch 1 (mean, std)"]
+        )
+    )
     return 0
 
 
