@@ -70,7 +70,7 @@ STEPS: list[tuple[str, str, str] | tuple[str, str, str, str]] = [
         "top_mode",
     ),
 ]
-DEFAULT_ROW = "top_mode"  # the default recipe
+DEFAULT_ROW = "lane_candidates"  # the default recipe: what `make train` trains
 PAPER = [  # every default the rows below change, set back to the paper's
     "model.decoder=paper",
     "model.local_motion=false",
@@ -240,9 +240,9 @@ def main(argv: list[str] | None = None) -> int:
         f"{OFFROAD_DISTANCE} m from every lane segment, among those inside the lane crop; "
         "`backwards_modes`: the share of modes of moving agents that end behind the "
         "agent's current position (`metrics`). The rows up to smooth_paths rank modes by "
-        "probability; top_mode builds on road (smooth_paths measured worse) and is the "
-        f"default recipe ({DEFAULT_ROW}); lane_goals and road_all each build on top_mode, "
-        "lane_candidates on lane_goals.",
+        "probability; top_mode builds on road (smooth_paths measured worse); lane_goals "
+        "and road_all each build on top_mode, lane_candidates on lane_goals. The default "
+        f"recipe (what `make train` trains): {DEFAULT_ROW}.",
         "",
     ]
     everyone = [r for rs in results.values() for r in rs]

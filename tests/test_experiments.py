@@ -21,6 +21,20 @@ def test_every_sweep_variant_is_a_valid_configuration():
             registry.check(variant_config(v, 0, quick=False))
 
 
+def test_the_quality_tables_default_row_is_what_make_train_trains():
+    """The row the quality table calls the default recipe is the tiny preset as shipped:
+    changing a default without the table (or the table without the default) fails here."""
+    from experiments.quality import DEFAULT_ROW, ROWS
+    from hgcrn_jax.config import override, preset
+
+    base, extra, _ = ROWS[DEFAULT_ROW]
+    assert override(preset(base), extra) == preset("tiny")
+    # and every other row differs from it in something
+    for name, (b, e, _) in ROWS.items():
+        if name != DEFAULT_ROW:
+            assert override(preset(b), e) != preset("tiny"), name
+
+
 def test_the_quick_modeling_sweep_writes_its_table(tiny_processed, tmp_path):
     out, runs = tmp_path / "results", tmp_path / "runs"
     argv = ["modeling", "--quick", "--seeds", "0", "--data", str(tiny_processed)]

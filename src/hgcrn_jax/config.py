@@ -127,9 +127,10 @@ class ModelConfig:
     gate: str = "sum"  # spatio-temporal gate g(H, M): sum | max
     map_encoder: str = "sage"
     motion_encoder: str = "gru"  # gru | none (a linear embedding of the state)
-    # anchored (agent frame, constant-velocity prior) | smooth (anchored, paths in a
-    # Bernstein basis) | paper
-    decoder: str = "anchored"
+    # lanes (anchored, each mode's goal drawn toward lane nodes by a pointer) | anchored
+    # (agent frame, constant-velocity prior) | smooth (anchored, paths in a Bernstein
+    # basis) | paper; lanes measured best (experiments/results/quality.md)
+    decoder: str = "lanes"
     # decoder=lanes: how many lane nodes of its scene each agent's goal pointer weighs,
     # the nearest its constant-velocity endpoint (0, or at least graph.max_lanes: all).
     # It bounds the decoder's memory at the av2 preset's 1664 lane slots; 512 kept a
@@ -268,7 +269,9 @@ PRESETS: dict[str, Config] = {
             max_e3=512,
             max_map_edges=384,
         ),
-        model=ModelConfig(hidden=32, num_gcm_layers=2),
+        # 128 lane candidates: 99% of focal agents keep a node near their true endpoint
+        # (experiments/results/lane_candidates.md) at 0.86x the step time of all 384
+        model=ModelConfig(hidden=32, num_gcm_layers=2, lane_candidates=128),
         train=TrainConfig(batch_size=32, epochs=8, lr=2e-3, warmup_steps=50, checkpoint_every=100),
     ),
 }

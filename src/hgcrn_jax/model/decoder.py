@@ -7,7 +7,7 @@ Four are registered (``model.parts``) under the names ``model.decoder`` takes:
   regression branch completes steps 1..T-1 from an embedding of each goal and H_P^0 (as
   a residual on the straight line from the current position to the goal); the score
   branch rates each trajectory.
-- ``anchored`` (the default): the same three branches, expressed in each agent's own
+- ``anchored``: the same three branches, expressed in each agent's own
   frame (origin at its current position, +x along its current heading) and anchored on
   its constant-velocity extrapolation: a goal is a learned offset from where the agent
   would be at its current velocity, a path a learned residual on the constant-velocity
@@ -16,7 +16,7 @@ Four are registered (``model.parts``) under the names ``model.decoder`` takes:
   see the current velocity must learn it back from features to extrapolate at all (the
   paper's decoder put the most probable goal at a third of the distance a car would
   actually drive). The branches see the agent's local velocity and heading besides H_P^0.
-- ``lanes``: ``anchored`` with each mode's goal anchored on the lane graph instead of
+- ``lanes`` (the default): ``anchored`` with each mode's goal anchored on the lane graph instead of
   on the constant-velocity endpoint alone: mode k points, by a softmax over the lane
   nodes of the agent's own scene and the constant-velocity endpoint (one more
   candidate), at where it goes, and the goal head adds an offset to that point. A
