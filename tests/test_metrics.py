@@ -6,6 +6,8 @@ import json
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from hgcrn_jax import metrics
 from hgcrn_jax.evaluation import constant_velocity
@@ -124,6 +126,26 @@ def test_aggregates_match_the_official_vectors(metric_vectors_path):
     focal, scored = eligible(data)
     np.testing.assert_array_equal(focal, [[True, False, False, False]])
     np.testing.assert_array_equal(scored, [[True, False, False, False]])
+
+
+@given(seed=st.integers(0, 2**16), lanes=st.integers(0, 40), radius=st.floats(0.0, 8.0))
+@settings(max_examples=60, deadline=None)
+def test_the_near_lanes_test_is_the_distance_test(seed, lanes, radius):
+    """``near_lanes`` (a k-d tree of the lane pieces' midpoints) flags exactly the points
+    that ``distance_to_lanes`` (every pair measured) puts within the radius: pieces of
+    mixed lengths, zero-length ones, and points on, beside and far from them."""
+    rng = np.random.default_rng(seed)
+    mid = rng.uniform(-30, 30, (lanes, 2))
+    vec = rng.normal(0, 4, (lanes, 2)) * (rng.random((lanes, 1)) < 0.9)
+    pts = np.concatenate(
+        [
+            rng.uniform(-40, 40, (200, 2)),
+            mid[:5] + rng.normal(0, radius + 0.1, (min(lanes, 5), 2)),  # near pieces
+            mid[:3] + 0.5 * vec[:3],  # on their ends
+        ]
+    )[None]  # (1, N, 2): any leading shape
+    want = metrics.distance_to_lanes(pts, mid, vec) <= radius
+    np.testing.assert_array_equal(metrics.near_lanes(pts, mid, vec, radius), want)
 
 
 def test_trust_metrics_on_a_hand_made_road():

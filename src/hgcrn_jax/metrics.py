@@ -10,6 +10,7 @@ most probable mode. Aggregates are means over agents.
 from __future__ import annotations
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 MISS_THRESHOLD = 2.0
 
@@ -125,6 +126,30 @@ def distance_to_lanes(points: np.ndarray, mid: np.ndarray, vec: np.ndarray) -> n
     return best.reshape(np.shape(points)[:-1])
 
 
+def near_lanes(points: np.ndarray, mid: np.ndarray, vec: np.ndarray, radius: float) -> np.ndarray:
+    """Whether each point (..., 2) lies within ``radius`` of a lane piece: the same test as
+    ``distance_to_lanes(...) <= radius``, without measuring every pair. A piece within
+    ``radius`` of a point has its midpoint within ``radius`` + its half length, so a k-d
+    tree of the midpoints finds the only pairs worth measuring (at the tiny preset's
+    scenes a few of the lane pieces per point instead of all)."""
+    shape = np.shape(points)[:-1]
+    pts = np.asarray(points, np.float64).reshape(-1, 2)
+    near = np.zeros(len(pts), bool)
+    if len(mid) == 0 or len(pts) == 0:
+        return near.reshape(shape)
+    mid, ab = np.asarray(mid, np.float64), np.asarray(vec, np.float64)
+    # (and a micrometre for the rounding of the tree's distances)
+    reach = radius + 0.5 * float(np.sqrt((ab * ab).sum(-1)).max()) + 1e-6
+    pairs = cKDTree(mid).sparse_distance_matrix(cKDTree(pts), reach, output_type="ndarray")
+    lane, pt = pairs["i"], pairs["j"]
+    a = mid[lane] - 0.5 * ab[lane]
+    denom = np.maximum((ab[lane] * ab[lane]).sum(-1), 1e-12)
+    t = np.clip(((pts[pt] - a) * ab[lane]).sum(-1) / denom, 0.0, 1.0)
+    d = np.linalg.norm(pts[pt] - (a + t[:, None] * ab[lane]), axis=-1)
+    near[pt[d <= radius]] = True
+    return near.reshape(shape)
+
+
 def offroad(
     forecasts: np.ndarray,
     mid: np.ndarray,
@@ -136,7 +161,7 @@ def offroad(
     where the map is known: within ``judged_radius`` of the origin (the lane crop radius
     less ``threshold``); beyond it no lane is known and the point is not counted."""
     judged = np.linalg.norm(forecasts, axis=-1) <= judged_radius
-    off = distance_to_lanes(forecasts, mid, vec) > threshold
+    off = ~near_lanes(forecasts, mid, vec, threshold)
     return off & judged, judged
 
 
