@@ -278,6 +278,32 @@ def test_model_output_shapes_and_no_cross_talk_between_scenarios(trainer_and_dat
     np.testing.assert_allclose(np.asarray(s1[0]), np.asarray(scores[0]), rtol=2e-4, atol=2e-4)
 
 
+def test_the_encoder_on_packed_agent_rows_forecasts_as_on_every_agent_slot(trainer_and_data):
+    """The same four scenes packed with one row per agent slot (B x A) and with exactly
+    their real agents' rows: the real agents' forecasts and the loss are the same."""
+    from hgcrn_jax.pipeline import full_budgets, pack, take
+    from hgcrn_jax.training import Trainer
+
+    _, data, _ = trainer_and_data
+    trainer = Trainer(SMALL, 100)  # its own: the shared one counts its compiled shapes
+    rows = take(data, np.arange(4))
+    full = full_budgets(rows, 4)
+    real = int(rows["agent_mask"].sum())
+    assert real < full.agents  # the test city's scenes leave slots empty
+    tight = replace(full, agents=real)
+    wide, packed = pack(rows, full), pack(rows, tight)
+    assert packed["agent_slots"].shape == (real,) and int(packed["overflow"]) == 0
+    state = trainer.init(wide)
+    t_wide, s_wide = trainer.predict(state["params"], wide)
+    t_tight, s_tight = trainer.predict(state["params"], packed)
+    m = rows["agent_mask"]
+    np.testing.assert_allclose(np.asarray(t_tight)[m], np.asarray(t_wide)[m], rtol=1e-4, atol=1e-3)
+    np.testing.assert_allclose(np.asarray(s_tight)[m], np.asarray(s_wide)[m], rtol=1e-4, atol=1e-4)
+    _, parts_tight = trainer.train_step(jax.tree.map(jnp.copy, state), packed)
+    _, parts_wide = trainer.train_step(state, wide)  # (the step donates its state)
+    np.testing.assert_allclose(float(parts_tight["loss"]), float(parts_wide["loss"]), rtol=1e-4)
+
+
 def test_training_steps_reduce_the_loss_and_compile_once(trainer_and_data):
     trainer, data, budgets = trainer_and_data
     batch = _batch(data, budgets)

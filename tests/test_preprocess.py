@@ -9,6 +9,8 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 import data_prep.preprocess as prep
 from hgcrn_jax import schema
@@ -156,6 +158,53 @@ def test_lane_nodes_pack_scenario_after_scenario_and_a_lane_budget_drops_their_e
     kept = sum(int(packed[f + "_mask"].sum()) for f in ("e0", "e1", "e3", "map_edges"))
     total = sum(int(data[f + "_mask"].sum()) for f in ("e0", "e1", "e3", "map_edges"))
     assert kept + int(packed["overflow"]) == total and int(packed["overflow"]) > 0
+
+
+@given(seed=st.integers(0, 2**16), budget=st.integers(1, 200))
+@settings(max_examples=40, deadline=None)
+def test_agents_pack_scenario_after_scenario_and_an_agent_budget_drops_the_rest(seed, budget):
+    """Random agent masks and agent -> agent edges: the packed rows are the real agents in
+    (scenario, slot) order up to the budget; agent_rows and agent_slots are inverse maps;
+    an edge survives with its ends renumbered exactly when both ends were kept, and every
+    other one is counted; a dropped agent leaves the loss (its mask is cleared)."""
+    from hgcrn_jax.pipeline import full_budgets, pack
+
+    rng = np.random.default_rng(seed)
+    B, g = 3, CFG.graph
+    A = g.max_agents
+    rows = schema.empty_rows(g, B)
+    rows["agent_mask"][:] = rng.random((B, A)) < rng.uniform(0.05, 0.9)
+    want = []  # (b, src slot, tgt slot) of the edges in snapshot 0
+    for b in range(B):
+        real = np.flatnonzero(rows["agent_mask"][b])
+        n = min(len(real) * 2, g.max_e3)
+        if len(real):
+            pairs = rng.choice(real, size=(n, 2))
+            rows["e3"][b, 0, :, :n] = pairs.T
+            rows["e3_mask"][b, 0, :n] = True
+            want += [(b, i, j) for i, j in pairs]
+    budgets = replace(full_budgets(rows, B), agents=budget)
+    out = pack(rows, budgets)
+    flat = np.flatnonzero(rows["agent_mask"].reshape(-1))  # real slots in order
+    kept = flat[:budget]
+    assert out["agent_slots"].shape == (budget,)
+    np.testing.assert_array_equal(out["agent_slots"][: len(kept)], kept)
+    assert np.all(out["agent_slots"][len(kept) :] == B * A)
+    agent_rows = out["agent_rows"].reshape(-1)
+    np.testing.assert_array_equal(agent_rows[kept], np.arange(len(kept)))
+    assert np.all(np.delete(agent_rows, kept) == budget)
+    np.testing.assert_array_equal(out["agent_mask"].reshape(-1), np.isin(np.arange(B * A), kept))
+    row_of = {int(s): r for r, s in enumerate(kept)}
+    survive = [
+        (row_of[b * A + i], row_of[b * A + j])
+        for b, i, j in want
+        if b * A + i in row_of and b * A + j in row_of
+    ]
+    m = out["e3_mask"][0]
+    got = list(zip(out["e3"][0, 0][m].tolist(), out["e3"][0, 1][m].tolist()))
+    assert got == survive
+    assert np.all(out["e3"][0][:, ~m] == budget)
+    assert int(out["overflow"]) == len(want) - len(survive)
 
 
 # ---------------------------------------------------------------- ids, resume, errors

@@ -1,16 +1,21 @@
 """Shards -> batches (numpy, on the host).
 
-A batch is a jraph-style disjoint union. Agent arrays keep a batch axis (B, A, ...), which
-the model flattens to B*A rows (losses and metrics read them per scenario). Lane nodes of
-the B scenarios are packed into one array of ``lanes`` rows (scenario after scenario),
-and the edge lists into one list per relation with global node indices, each padded with
-its global sentinel (B*A for agents, ``lanes`` for lane nodes). Per-scenario budgets are
+A batch is a jraph-style disjoint union. Agent arrays keep a batch axis (B, A, ...)
+(losses and metrics read them per scenario); the encoder computes on their real agents
+only, packed into ``agents`` rows scenario after scenario (``agent_slots`` (N_a,) is the
+flat slot b*A + a of each packed row, B*A where none; ``agent_rows`` (B, A) the packed row
+of each slot, N_a where none), and the decoder reads them back per slot. Lane nodes of the
+B scenarios are packed into one array of ``lanes`` rows (scenario after scenario), and
+the edge lists into one list per relation with global node indices, each padded with its
+global sentinel (``agents`` for agents, ``lanes`` for lane nodes). Per-scenario budgets are
 sized for the largest scenes, so a batch of B scenes rarely needs B times that: packing
 to budgets fitted on the training split (mean + 4 standard deviations of a batch's total)
 cuts the padded rows the model computes on (at the av2 preset, 32 scenes: 20k lane rows
-instead of 32k).
-A training batch over a budget drops its last lanes or edges; ``overflow`` counts the
-edges dropped, those of dropped lanes included, and the training log reports it.
+instead of 32k; at the tiny preset 768 agent rows instead of 1536, where a scene holds
+15 of its 48 agent slots on average).
+A training batch over a budget drops its last agents, lanes or edges; ``overflow`` counts
+the edges dropped, those of dropped nodes included, and the training log reports it (a
+dropped agent is also left out of the loss).
 Evaluation never drops anything: ``eval_batches`` packs scenes greedily, moves a scene
 that does not fit to the next batch (as ``jraph.dynamically_batch`` does) and gives a scene
 larger than any budget a batch of its own with budgets grown to fit it, so a scene's
@@ -33,9 +38,10 @@ ROUND = 128
 @dataclass(frozen=True)
 class EdgeBudgets:
     """Rows per batch: edges for each relation (per snapshot for e1/e3, per relation for
-    map) and lane nodes (``lanes``; 0, as in runs made before lanes were packed, means
-    B x the per-scenario budget). With data parallelism (``devices`` > 1) these are one
-    device's: a training batch is ``devices`` packs of ``batch_size`` scenes each."""
+    map), lane nodes (``lanes``) and agents (``agents``); a node budget of 0, as in runs
+    made before those nodes were packed, means B x the per-scenario budget. With data
+    parallelism (``devices`` > 1) these are one device's: a training batch is
+    ``devices`` packs of ``batch_size`` scenes each."""
 
     batch_size: int
     e0: int
@@ -43,6 +49,7 @@ class EdgeBudgets:
     e3: int
     map_edges: int
     lanes: int = 0
+    agents: int = 0
     devices: int = 1
 
     @property
@@ -56,10 +63,10 @@ def _round(x: float) -> int:
 
 
 def fit_edge_budgets(data: dict[str, np.ndarray], batch_size: int) -> EdgeBudgets:
-    """Budgets from the split's per-scenario edge and lane counts (capped at B x the
+    """Budgets from the split's per-scenario edge, lane and agent counts (capped at B x the
     per-scenario budget)."""
     out = {}
-    for f in (*EDGE_FIELDS, "lane"):
+    for f in (*EDGE_FIELDS, "lane", "agent"):
         m = data[f + "_mask"]  # (S, [P|R,] E) or (S, L)
         counts = (
             m.sum(-1).reshape(len(m), -1).max(1).astype(np.float64)
@@ -69,24 +76,24 @@ def fit_edge_budgets(data: dict[str, np.ndarray], batch_size: int) -> EdgeBudget
         cap = batch_size * m.shape[-1]
         want = batch_size * counts.mean() + 4.0 * np.sqrt(batch_size) * counts.std()
         out[f] = min(cap, _round(want)) if len(counts) else cap
-    out["lanes"] = out.pop("lane")
+    out["lanes"], out["agents"] = out.pop("lane"), out.pop("agent")
     return EdgeBudgets(batch_size, **out)
 
 
 def full_budgets(data: dict[str, np.ndarray], batch_size: int) -> EdgeBudgets:
     """Budgets that never overflow (B x the per-scenario budget)."""
-    sizes = (batch_size * data[f + "_mask"].shape[-1] for f in (*EDGE_FIELDS, "lane"))
+    sizes = (batch_size * data[f + "_mask"].shape[-1] for f in (*EDGE_FIELDS, "lane", "agent"))
     return EdgeBudgets(batch_size, *sizes)
 
 
 RowMap = Callable[[np.ndarray, np.ndarray], np.ndarray]  # (scenario, local) -> global row
 
 
-def _lane_index(lane_mask: np.ndarray, budget: int) -> np.ndarray:
-    """lane_mask (B, L) -> (B, L) row of each lane node in the packed array, scenario
-    after scenario; ``budget`` (the sentinel) for empty slots and lanes over budget."""
-    idx = np.cumsum(lane_mask.reshape(-1)).reshape(lane_mask.shape) - 1
-    return np.where(lane_mask & (idx < budget), idx, budget)
+def _node_index(mask: np.ndarray, budget: int) -> np.ndarray:
+    """mask (B, N) -> (B, N) row of each node in the packed array, scenario after
+    scenario; ``budget`` (the sentinel) for empty slots and nodes over budget."""
+    idx = np.cumsum(mask.reshape(-1)).reshape(mask.shape) - 1
+    return np.where(mask & (idx < budget), idx, budget)
 
 
 def _pack_edges(
@@ -122,14 +129,16 @@ def pack(rows: dict[str, np.ndarray], budgets: EdgeBudgets) -> dict[str, np.ndar
     """Scenario-stacked arrays (B, ...) -> a packed batch for the model. ``overflow`` holds
     the number of edges dropped because the batch exceeded its budgets; ``lane_rows`` maps
     each scenario's lane slots to their packed rows (the on-road term and a decoder that
-    reads the lanes find a scene's own lane nodes through it)."""
+    reads the lanes find a scene's own lane nodes through it); ``agent_rows`` and
+    ``agent_slots`` map agent slots to packed agent rows and back."""
     B, P, A = rows["agent_valid"].shape
     L = rows["lane_mask"].shape[1]
-    Na, Nl = B * A, budgets.lanes or B * L
-    lane_row = _lane_index(rows["lane_mask"], Nl)  # (B, L)
+    Na, Nl = budgets.agents or B * A, budgets.lanes or B * L
+    lane_row = _node_index(rows["lane_mask"], Nl)  # (B, L)
+    agent_row = _node_index(rows["agent_mask"], Na)  # (B, A)
 
     def agent(b, i):
-        return (b * A + i).astype(np.int32)
+        return agent_row[b, i].astype(np.int32)
 
     def lane(b, i):
         return lane_row[b, i].astype(np.int32)
@@ -149,6 +158,13 @@ def pack(rows: dict[str, np.ndarray], budgets: EdgeBudgets) -> dict[str, np.ndar
         and not k.startswith("lane_")
     }
     out["lane_rows"] = lane_row.astype(np.int32)  # (B, L)
+    out["agent_rows"] = agent_row.astype(np.int32)  # (B, A)
+    slots = np.full(Na, B * A, np.int32)  # (N_a,)
+    alive = agent_row < Na
+    slots[agent_row[alive]] = np.flatnonzero(alive)
+    out["agent_slots"] = slots
+    # an agent over budget has no encoding: out of the loss (its edges count in overflow)
+    out["agent_mask"] = rows["agent_mask"] & alive
     kept = lane_row < Nl
     for k in ("lane_feat", "lane_coord", "lane_mask"):
         v = rows[k]
@@ -217,13 +233,16 @@ def train_batches(
         yield i, pack_batch(take(data, order[i * B : (i + 1) * B]), budgets)
 
 
-BUDGET_FIELDS = ("lanes", *EDGE_FIELDS)
+BUDGET_FIELDS = ("agents", "lanes", *EDGE_FIELDS)
 
 
 def scene_sizes(data: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-    """Rows each scene needs of each budget: lanes (S, 1), e0 (S, 1), e1/e3 (S, P) per
-    snapshot, map_edges (S, R) per relation."""
-    out = {"lanes": data["lane_mask"].sum(-1)[:, None]}
+    """Rows each scene needs of each budget: agents (S, 1), lanes (S, 1), e0 (S, 1), e1/e3
+    (S, P) per snapshot, map_edges (S, R) per relation."""
+    out = {
+        "agents": data["agent_mask"].sum(-1)[:, None],
+        "lanes": data["lane_mask"].sum(-1)[:, None],
+    }
     for f in EDGE_FIELDS:
         m = data[f + "_mask"].sum(-1)
         out[f] = m if m.ndim == 2 else m[:, None]
@@ -268,14 +287,24 @@ def pick_bucket(rows: dict[str, np.ndarray], buckets: tuple[EdgeBudgets, ...]) -
     return buckets[-1]
 
 
-def _limits(budgets: EdgeBudgets, lane_slots: int) -> dict[str, int]:
-    return {f: getattr(budgets, f) or lane_slots for f in BUDGET_FIELDS}
+Slots = dict[str, int]  # node budget -> its B x per-scenario slots (what 0 stands for)
 
 
-def greedy_groups(sizes: dict[str, np.ndarray], budgets: EdgeBudgets, lane_slots: int):
+def node_slots(data: dict[str, np.ndarray], batch_size: int) -> Slots:
+    return {
+        "lanes": batch_size * data["lane_mask"].shape[1],
+        "agents": batch_size * data["agent_mask"].shape[1],
+    }
+
+
+def _limits(budgets: EdgeBudgets, slots: Slots) -> dict[str, int]:
+    return {f: getattr(budgets, f) or slots[f] for f in BUDGET_FIELDS}
+
+
+def greedy_groups(sizes: dict[str, np.ndarray], budgets: EdgeBudgets, slots: Slots):
     """Consecutive groups of scene indices, each within the budgets and at most B scenes
     (a scene too large for any budget forms a group of its own)."""
-    limits = _limits(budgets, lane_slots)
+    limits = _limits(budgets, slots)
     n = len(sizes["lanes"])
     group: list[int] = []
     used = {f: np.zeros(sizes[f].shape[1], np.int64) for f in BUDGET_FIELDS}
@@ -294,9 +323,9 @@ def greedy_groups(sizes: dict[str, np.ndarray], budgets: EdgeBudgets, lane_slots
         yield np.array(group)
 
 
-def grown(budgets: EdgeBudgets, sizes: dict[str, np.ndarray], lane_slots: int) -> EdgeBudgets:
+def grown(budgets: EdgeBudgets, sizes: dict[str, np.ndarray], slots: Slots) -> EdgeBudgets:
     """``budgets`` enlarged (to a multiple of ROUND) where one group of scenes needs more."""
-    limits = _limits(budgets, lane_slots)
+    limits = _limits(budgets, slots)
     need = {f: int(sizes[f].sum(0).max()) for f in BUDGET_FIELDS}
     if all(need[f] <= limits[f] for f in BUDGET_FIELDS):
         return budgets
@@ -312,10 +341,10 @@ def eval_batches(
     nothing is ever dropped; short batches are padded with empty scenarios."""
     B = budgets.batch_size
     sizes = scene_sizes(data)
-    lane_slots = B * data["lane_mask"].shape[1]
-    for idx in greedy_groups(sizes, budgets, lane_slots):
+    slots = node_slots(data, B)
+    for idx in greedy_groups(sizes, budgets, slots):
         mine = {f: v[idx] for f, v in sizes.items()}
-        batch = pack(pad_rows(take(data, idx), B), grown(budgets, mine, lane_slots))
+        batch = pack(pad_rows(take(data, idx), B), grown(budgets, mine, slots))
         if batch["overflow"]:
             raise AssertionError("an evaluation batch dropped edges")  # greedy_groups' job
         yield idx, batch

@@ -85,7 +85,9 @@ HOST_ONLY = tuple(k for k, f in FIELDS.items() if f.dtype == STR)  # kept on the
 LABELS = ("target", "target_valid")  # what a forecast is scored against; never a model input
 # a packed batch (``pipeline.pack``) also carries lane_rows (B, L) int32, the packed row of
 # each scenario's lane slots (N_l where none): the way from an agent to the lane nodes of
-# its own scene, for the on-road term and for a decoder that reads the lanes
+# its own scene, for the on-road term and for a decoder that reads the lanes;
+# agent_slots (N_a,) int32, the flat slot b*A + a of each packed agent row (B*A where
+# none), and agent_rows (B, A) int32, the packed row of each agent slot (N_a where none)
 
 
 def build_id(cfg: GraphConfig) -> str:

@@ -26,7 +26,9 @@ from hgcrn_jax.config import Config, GraphConfig
 from hgcrn_jax.errors import CorruptFileError, MissingFileError, SchemaMismatchError
 from hgcrn_jax.pipeline import EdgeBudgets, full_budgets, pack
 
-ARTIFACT_VERSION = 3  # 3: programs take lane_rows (a decoder may read the lanes)
+# 3: programs take lane_rows (a decoder may read the lanes); 4: and agent_slots and
+# agent_rows (the encoder computes on packed agent rows)
+ARTIFACT_VERSION = 4
 FILES = {
     "params": "params.npz",
     "config": "config.json",
@@ -44,9 +46,10 @@ def single_scene_inputs(cfg: GraphConfig, budgets: EdgeBudgets | None = None) ->
 
 
 def shape_key(inputs: dict) -> tuple:
-    """What tells the programs apart: the packed lane and edge rows."""
+    """What tells the programs apart: the packed agent, lane and edge rows."""
     return tuple(np.shape(inputs[k])[-1] for k in ("e0", "e1", "e3", "map_edges")) + (
         np.shape(inputs["lane_mask"])[0],
+        np.shape(inputs["agent_slots"])[0],
     )
 
 

@@ -122,6 +122,8 @@ class Lanes(NamedTuple):
     mask: jax.Array  # (N_l,) real lane nodes
     rows: jax.Array  # (B, L) packed row of each scene's lane slots; N_l where none
     candidates: int = 0  # the C nodes nearest each agent's CV endpoint; 0: all L
+    # (N,) the scene of each agent row (B where none); None: rows are the B*A slots
+    scene: jax.Array | None = None
 
 
 class LaneAnchor(nn.Module):
@@ -142,27 +144,24 @@ class LaneAnchor(nn.Module):
         cv_end (N, 2) local in 10 m units -> anchors (N, K, 2) local, 10 m units."""
         d, K = self.hidden, self.num_modes
         B, L = lanes.rows.shape
-        N = x.shape[0]
-        A = N // B
-        # each scene's own lane slots; empty slots (row N_l) read zeros and False
-        lane_h = gather(lanes.h.astype(x.dtype), lanes.rows)  # (B, L, d)
-        lane_xy = gather(lanes.coord, lanes.rows) / COORD_SCALE  # (B, L, 2) metres
-        valid = gather(lanes.mask, lanes.rows)  # (B, L)
-        rel = lane_xy[:, None] - pos.reshape(B, A, 1, 2)  # (B, A, L, 2) metres
-        rel = _to_local(rel.reshape(N, L, 2) * COORD_SCALE, head)  # (N, L, 2) 10 m units
-        keep = jnp.broadcast_to(valid[:, None], (B, A, L)).reshape(N, L)
-        lane_term = nn.Dense(d, use_bias=False, name="pair_lane")(lane_h)  # (B, L, d)
+        N, Nl = x.shape[0], lanes.h.shape[0]
+        scene = jnp.arange(N) // (N // B) if lanes.scene is None else lanes.scene  # (N,)
+        # the packed lane row of each slot of each agent's own scene (N_l: empty slot, or
+        # no scene), which reads zeros and False
+        rows = jnp.take(lanes.rows, scene, axis=0, mode="fill", fill_value=Nl)  # (N, L)
+        lane_xy = gather(lanes.coord, rows) / COORD_SCALE  # (N, L, 2) metres
+        keep = gather(lanes.mask, rows)  # (N, L)
+        rel = _to_local((lane_xy - pos[:, None]) * COORD_SCALE, head)  # (N, L, 2) 10 m
+        # per lane node once, then gathered per agent
+        lane_term = nn.Dense(d, use_bias=False, name="pair_lane")(lanes.h.astype(x.dtype))
         C = lanes.candidates
         if 0 < C < L:  # the C real nodes nearest each agent's CV endpoint (N, C)
             d2 = jnp.where(keep, jnp.sum((rel - cv_end[:, None]) ** 2, -1), jnp.inf)
             _, idx = jax.lax.top_k(-jax.lax.stop_gradient(d2), C)
             rel = jnp.take_along_axis(rel, idx[..., None], 1)  # (N, C, 2)
             keep = jnp.take_along_axis(keep, idx, 1)
-            scene = jnp.arange(N) // A
-            lane_term = lane_term.reshape(B * L, d)[scene[:, None] * L + idx]  # (N, C, d)
-        else:
-            C = L
-            lane_term = jnp.broadcast_to(lane_term[:, None], (B, A, L, d)).reshape(N, L, d)
+            rows = jnp.take_along_axis(rows, idx, 1)
+        lane_term = gather(lane_term, rows)  # (N, C, d), C = L without a restriction
         to_cv = rel - cv_end[:, None]  # (N, C, 2)
         feats = jnp.concatenate([rel, to_cv, jnp.linalg.norm(to_cv, axis=-1, keepdims=True)], -1)
         pair = nn.Dense(d, name="pair_agent")(x)[:, None] + lane_term
@@ -197,8 +196,8 @@ class AnchoredDecoder(nn.Module):
         self, h: jax.Array, agent_state: jax.Array, lanes: Lanes | None = None
     ) -> tuple[jax.Array, jax.Array]:
         """h (N, d), agent_state (N, 6) of the last snapshot (and with ``lane_goals`` the
-        lane nodes, N = B * A) -> trajectories (N, K, F, 2) in metres in the scenario
-        frame, scores (N, K)."""
+        lane nodes; N = B * A, or any agent rows with ``lanes.scene``) -> trajectories
+        (N, K, F, 2) in metres in the scenario frame, scores (N, K)."""
         d, K, F = self.hidden, self.num_modes, self.num_future
         pos, head, vel = current_state(agent_state)
         v_loc = _to_local(vel, head)  # (N, 2) m/s: forward and lateral speed

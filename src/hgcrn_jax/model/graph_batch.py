@@ -1,8 +1,11 @@
 """A packed batch (see ``pipeline.pack``) as one disjoint-union graph, inside jit.
 
-Agent nodes of all B scenarios are flattened to N_a = B*A rows; lane nodes come packed
-(N_l rows, the batch's lane budget); the packed edge lists already hold global indices,
-padding at the sentinel N_a (or N_l), which the segment ops drop.
+The real agents of the B scenarios come packed into N_a rows (the batch's agent budget:
+``agent_slots`` names the slot b*A + a of each), lane nodes into N_l rows (its lane
+budget); the packed edge lists already hold global indices, padding at the sentinel N_a
+(or N_l), which the segment ops drop. Encoder and decoder compute on the packed rows;
+``unpack`` takes a per-row result back to the B*A agent slots (zeros where no agent), the
+layout the losses and metrics read.
 """
 
 from __future__ import annotations
@@ -22,7 +25,7 @@ class Edges(NamedTuple):
 
 
 class GraphBatch(NamedTuple):
-    num_agents: int  # N_a = B * A
+    num_agents: int  # N_a: agent rows of the packed batch
     num_lanes: int  # N_l: lane rows of the packed batch
     agent_state: jax.Array  # (P, N_a, 6)
     agent_type: jax.Array  # (N_a,) int
@@ -36,16 +39,26 @@ class GraphBatch(NamedTuple):
     e1: Edges  # per snapshot: leaves have a leading P axis; agent -> lane
     e3: Edges  # per snapshot; agent -> agent
     map_edges: tuple[Edges, ...]  # pre, suc, left, right (lane -> lane)
+    agent_rows: jax.Array  # (B*A,) packed row of each agent slot; N_a where none
+    agent_slots: jax.Array  # (N_a,) flat slot b*A + a of each packed row; B*A where none
+
+    def unpack(self, x: jax.Array, axis: int = 0) -> jax.Array:
+        """x with N_a rows on ``axis`` -> B*A agent slots on it (zeros where none)."""
+        return jnp.take(x, self.agent_rows, axis=axis, mode="fill", fill_value=0)
 
 
 def make_graph_batch(batch: dict[str, jax.Array]) -> GraphBatch:
     batch = {k: jnp.asarray(v) for k, v in batch.items()}
     B, P, A = batch["agent_valid"].shape
-    Na, Nl = B * A, batch["lane_mask"].shape[0]
+    slots = batch["agent_slots"]  # (N_a,) flat slot of each packed row, B*A where none
+    Na, Nl = slots.shape[0], batch["lane_mask"].shape[0]
 
-    def per_snap(x):  # (B, P, A, ...) -> (P, B*A, ...)
+    def rows(x, axis):  # B*A slots on ``axis`` -> the N_a packed rows (zeros where none)
+        return jnp.take(x, slots, axis=axis, mode="fill", fill_value=0)
+
+    def per_snap(x):  # (B, P, A, ...) -> (P, N_a, ...)
         x = jnp.swapaxes(x, 0, 1)
-        return x.reshape((P, B * A) + x.shape[3:])
+        return rows(x.reshape((P, B * A) + x.shape[3:]), 1)
 
     state = batch["agent_state"].astype(jnp.float32)
     state = state.at[..., :2].multiply(COORD_SCALE)
@@ -67,7 +80,7 @@ def make_graph_batch(batch: dict[str, jax.Array]) -> GraphBatch:
         num_agents=Na,
         num_lanes=Nl,
         agent_state=per_snap(state),
-        agent_type=batch["agent_type"].reshape(-1).astype(jnp.int32),
+        agent_type=rows(batch["agent_type"].reshape(-1).astype(jnp.int32), 0),
         agent_disp=per_snap(disp),
         agent_valid=per_snap(batch["agent_valid"]),
         agent_coord=per_snap(state[..., :2]),
@@ -78,4 +91,6 @@ def make_graph_batch(batch: dict[str, jax.Array]) -> GraphBatch:
         e1=edges("e1"),
         e3=edges("e3"),
         map_edges=maps,
+        agent_rows=batch["agent_rows"].reshape(-1),
+        agent_slots=slots,
     )

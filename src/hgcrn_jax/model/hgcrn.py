@@ -144,18 +144,21 @@ class HGCRN(nn.Module):
             (h_a, h_l), states = scan(cfg, conv, gate, gcm, name="encoder")(
                 (h_a, h_l), (m, g.agent_coord, e1, e3), (g.lane_coord, g.e0)
             )
-        # H_p^0 after every snapshot (or pass) (P, N_a, d), kept when "intermediates" is
-        # mutable
-        self.sow("intermediates", "agent_states", states)
+        # H_p^0 after every snapshot (or pass), per agent slot (P, B*A, d), kept when
+        # "intermediates" is mutable
+        self.sow("intermediates", "agent_states", g.unpack(states, axis=1))
 
         decoder = self.part("decoder")(d, cfg.num_modes, self.graph.num_future, name="decoder")
         h_a = h_a.astype(jnp.promote_types(h_a.dtype, jnp.float32))
         if getattr(decoder, "reads_lanes", False):  # a decoder that reads the lane nodes
+            scene = g.agent_slots // A  # (N_a,); B where no agent
             lanes = Lanes(
-                h_l, g32.lane_coord, g32.lane_mask, batch["lane_rows"], cfg.lane_candidates
+                h_l, g32.lane_coord, g32.lane_mask, batch["lane_rows"], cfg.lane_candidates, scene
             )
             traj, scores = decoder(h_a, g32.agent_state[-1], lanes)
         else:
             traj, scores = decoder(h_a, g32.agent_state[-1])  # (N_a, K, F, 2) m, scene frame
+        # back from the packed agent rows to the B*A agent slots (zeros where no agent)
+        traj, scores = g32.unpack(traj), g32.unpack(scores)
         K, F = cfg.num_modes, self.graph.num_future
         return traj.reshape(B, A, K, F, 2), scores.reshape(B, A, K)
