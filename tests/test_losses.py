@@ -14,7 +14,12 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from hgcrn_jax import metrics, schema
-from hgcrn_jax.losses import ROAD_MARGIN, road_loss, scene_lane_distance
+from hgcrn_jax.losses import (
+    ROAD_MARGIN,
+    reachable_lane_distance,
+    road_loss,
+    scene_lane_distance,
+)
 from hgcrn_jax.pipeline import full_budgets, pack
 
 GRAPH = replace(SMALL.graph, max_agents=2, max_lanes=8)
@@ -47,6 +52,44 @@ def test_scene_lane_distance_is_the_off_road_metrics_distance_within_each_scene(
         np.testing.assert_allclose(got[b], want, rtol=1e-4, atol=1e-3)
 
 
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 2**16), tight=st.booleans())
+def test_reachable_lane_distance_reads_each_agents_own_e1_lanes(seed, tight):
+    """Agents in scattered slots, so that their packed rows are not their slots (and with
+    ``tight`` an agent budget of exactly the real agents): each goal is measured against
+    the lane nodes its own agent's E1 edges of the last snapshot reach; inf without any."""
+    rng = np.random.default_rng(seed)
+    g = replace(SMALL.graph, max_agents=4, max_lanes=8)
+    A, L = g.max_agents, g.max_lanes
+    rows = schema.empty_rows(g, B)
+    rows["agent_mask"][:] = rng.random((B, A)) < 0.6
+    rows["lane_mask"][:] = True
+    rows["lane_coord"][:] = rng.uniform(-30, 30, (B, L, 2))
+    reach = {}
+    for b in range(B):
+        pairs = [(a, lane) for a in np.flatnonzero(rows["agent_mask"][b]) for lane in range(L)]
+        pairs = [pr for pr in pairs if rng.random() < 0.3]
+        for j, (a, lane) in enumerate(pairs):
+            rows["e1"][b, -1, :, j] = (a, lane)
+            rows["e1_mask"][b, -1, j] = True
+            reach.setdefault((b, a), []).append(lane)
+    budgets = full_budgets(rows, B)
+    if tight:
+        budgets = replace(budgets, agents=max(int(rows["agent_mask"].sum()), 1))
+    packed = pack(rows, budgets)
+    goals = rng.uniform(-40, 40, (B, A, K, 2)).astype(np.float32)
+    got = np.asarray(reachable_lane_distance(jnp.asarray(goals), jax.tree.map(jnp.asarray, packed)))
+    for b in range(B):
+        for a in np.flatnonzero(rows["agent_mask"][b]):
+            lanes = rows["lane_coord"][b, reach.get((b, a), [])]  # (n, 2)
+            want = (
+                np.linalg.norm(goals[b, a][:, None] - lanes[None], axis=-1).min(1)
+                if len(lanes)
+                else np.full(K, np.inf)
+            )
+            np.testing.assert_allclose(got[b, a], want, rtol=1e-5, atol=1e-4)
+
+
 def _road_batch() -> dict[str, jax.Array]:
     """One scene: a road along +x from 0 to 100 m in 2 m pieces; its one agent, moving at
     5 m/s, reaches (E1) only the first 26 pieces, up to 52 m."""
@@ -59,6 +102,7 @@ def _road_batch() -> dict[str, jax.Array]:
         "lane_coord": mids,
         "lane_feat": feat,
         "lane_rows": jnp.arange(50, dtype=jnp.int32)[None],  # (B=1, L=50)
+        "agent_slots": jnp.zeros((1,), jnp.int32),  # its one agent row is slot 0
         "agent_state": jnp.zeros((1, P, 1, 6)).at[..., 2].set(5.0),
         "agent_type": jnp.zeros((1, 1), jnp.int8),  # a vehicle
     }

@@ -134,6 +134,8 @@ def reachable_lane_distance(goals: jax.Array, batch: dict[str, jax.Array]) -> ja
     its agent can reach (its E1 set at the last snapshot); inf for an agent without one."""
     B, A, K = goals.shape[:3]
     src, tgt, mask = batch["e1"][-1, 0], batch["e1"][-1, 1], batch["e1_mask"][-1]  # (E,)
+    # the edges name packed agent rows: back to the B*A agent slots (B*A where none)
+    src = jnp.take(batch["agent_slots"], src, axis=0, mode="fill", fill_value=B * A)
     lanes = batch["lane_coord"]  # (N_l, 2) metres
     d = jnp.linalg.norm(
         jnp.take(goals.reshape(B * A, K, 2), src, axis=0, mode="fill", fill_value=0.0)
