@@ -25,10 +25,11 @@ Parts and the interface each must have:
 - ``gate``: a function ``g(H, M) -> H``, the spatio-temporal gate;
 - ``map_encoder``: ``(hidden, num_layers)``, ``(lane_feat, lane_mask, relations) -> h``;
 - ``motion_encoder``: ``(hidden, local)``, ``(state, type, disp, valid) -> M (P, N, d)``;
-- ``decoder``: ``(hidden, num_modes, num_future)``, ``(h, agent_state) -> (traj, scores)``;
+- ``decoder``: ``(hidden, num_modes, num_future)``, ``(h, agent_state) -> (traj, scores)``
+  row by row over the batch's packed agent rows (N, not B x A: ``graph_batch``);
   one whose instance has ``reads_lanes`` True is called with the lane nodes as well,
-  ``(h, agent_state, lanes)`` (``decoder.Lanes``: the lane nodes, and how many of
-  them each agent may weigh, ``model.lane_candidates``);
+  ``(h, agent_state, lanes)`` (``decoder.Lanes``: the lane nodes, each row's scene,
+  and how many of them each agent may weigh, ``model.lane_candidates``);
 - ``loss``: ``loss(traj, scores, batch, train_cfg, lane_radius) -> (total, parts)``.
 """
 
