@@ -106,7 +106,13 @@ def test_a_damaged_shard_surfaces_in_the_consumer(tiny_processed, tmp_path):
 
 
 def test_training_streams_and_resumes_to_the_same_parameters(tiny_processed, tmp_path):
-    from hgcrn_jax.runs import load_trained
+    """The final training state of a run stopped after one step and resumed is that of
+    the run trained straight through. (Their best checkpoints may differ: the stopped run
+    also validated, and kept, its first step.)"""
+    import orbax.checkpoint as ocp
+
+    from hgcrn_jax.checkpoints import checkpoint_managers, close, restore
+    from hgcrn_jax.runs import dummy_batch, load_run_config
     from hgcrn_jax.training import init_state, train
 
     cfg = override(
@@ -118,10 +124,21 @@ def test_training_streams_and_resumes_to_the_same_parameters(tiny_processed, tmp
     # stopped after one step: mid-epoch (an epoch holds at least two batches here)
     assert train(cfg, tiny_processed, resumed, log=lambda *_: None, stop_after=1)["step"] == 1
     train(cfg, tiny_processed, resumed, log=lambda *_: None)
-    a = load_trained(straight, init_state)
-    b = load_trained(resumed, init_state)
-    assert a.checkpoint["step"] == b.checkpoint["step"]
-    for x, y in zip(jax.tree.leaves(a.params), jax.tree.leaves(b.params)):
+
+    def final(run):
+        run_cfg, budgets = load_run_config(run)
+        like = init_state(run_cfg, budgets, dummy_batch(run_cfg, budgets))
+        latest, best = checkpoint_managers(run, writable=False)
+        try:
+            step = latest.latest_step()
+            state, _ = restore(latest, jax.tree.map(ocp.utils.to_shape_dtype_struct, like))
+        finally:
+            close(latest, best)
+        return step, state
+
+    (sa, a), (sb, b) = final(straight), final(resumed)
+    assert sa == sb == 3
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-5, atol=1e-6)
 
 

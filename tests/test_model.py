@@ -861,6 +861,7 @@ def test_the_road_term_judges_only_untrained_modes_within_the_lane_crop():
         "e1": jnp.zeros((P, 2, E), jnp.int32).at[:, 1].set(jnp.arange(E)),  # agent 0 -> all
         "e1_mask": jnp.ones((P, E), bool),
         "lane_coord": lanes,
+        "agent_slots": jnp.zeros((1,), jnp.int32),  # its one agent row is slot 0
         "agent_state": jnp.zeros((1, P, 1, 6)).at[..., 2].set(5.0),  # moving at 5 m/s
         "agent_type": jnp.zeros((1, 1), jnp.int8),  # a vehicle
     }

@@ -1,10 +1,11 @@
 """Shards -> batches (numpy, on the host).
 
 A batch is a jraph-style disjoint union. Agent arrays keep a batch axis (B, A, ...)
-(losses and metrics read them per scenario); the encoder computes on their real agents
-only, packed into ``agents`` rows scenario after scenario (``agent_slots`` (N_a,) is the
-flat slot b*A + a of each packed row, B*A where none; ``agent_rows`` (B, A) the packed row
-of each slot, N_a where none), and the decoder reads them back per slot. Lane nodes of the
+(losses and metrics read them per scenario); the encoder and the decoder compute on the
+real agents only, packed into ``agents`` rows scenario after scenario (``agent_slots``
+(N_a,) is the flat slot b*A + a of each packed row, B*A where none; ``agent_rows`` (B, A)
+the packed row of each slot, N_a where none), and the forecasts go back to the slots;
+packed edges name packed agent rows. Lane nodes of the
 B scenarios are packed into one array of ``lanes`` rows (scenario after scenario), and
 the edge lists into one list per relation with global node indices, each padded with its
 global sentinel (``agents`` for agents, ``lanes`` for lane nodes). Per-scenario budgets are
@@ -291,6 +292,8 @@ Slots = dict[str, int]  # node budget -> its B x per-scenario slots (what 0 stan
 
 
 def node_slots(data: dict[str, np.ndarray], batch_size: int) -> Slots:
+    """The lane and agent slots of ``batch_size`` scenes: the limit a node budget of 0
+    stands for."""
     return {
         "lanes": batch_size * data["lane_mask"].shape[1],
         "agents": batch_size * data["agent_mask"].shape[1],
@@ -345,6 +348,6 @@ def eval_batches(
     for idx in greedy_groups(sizes, budgets, slots):
         mine = {f: v[idx] for f, v in sizes.items()}
         batch = pack(pad_rows(take(data, idx), B), grown(budgets, mine, slots))
-        if batch["overflow"]:
-            raise AssertionError("an evaluation batch dropped edges")  # greedy_groups' job
+        if batch["overflow"] or batch["agent_mask"].sum() != mine["agents"].sum():
+            raise AssertionError("an evaluation batch dropped agents or edges")  # greedy's job
         yield idx, batch
