@@ -288,26 +288,16 @@ def pick_bucket(rows: dict[str, np.ndarray], buckets: tuple[EdgeBudgets, ...]) -
     return buckets[-1]
 
 
-Slots = dict[str, int]  # node budget -> its B x per-scenario slots (what 0 stands for)
+def _limits(budgets: EdgeBudgets, full: EdgeBudgets) -> dict[str, int]:
+    """Each budget's limit: its value, or where a node budget is 0, ``full``'s (B x the
+    per-scenario slots)."""
+    return {f: getattr(budgets, f) or getattr(full, f) for f in BUDGET_FIELDS}
 
 
-def node_slots(data: dict[str, np.ndarray], batch_size: int) -> Slots:
-    """The lane and agent slots of ``batch_size`` scenes: the limit a node budget of 0
-    stands for."""
-    return {
-        "lanes": batch_size * data["lane_mask"].shape[1],
-        "agents": batch_size * data["agent_mask"].shape[1],
-    }
-
-
-def _limits(budgets: EdgeBudgets, slots: Slots) -> dict[str, int]:
-    return {f: getattr(budgets, f) or slots[f] for f in BUDGET_FIELDS}
-
-
-def greedy_groups(sizes: dict[str, np.ndarray], budgets: EdgeBudgets, slots: Slots):
+def greedy_groups(sizes: dict[str, np.ndarray], budgets: EdgeBudgets, full: EdgeBudgets):
     """Consecutive groups of scene indices, each within the budgets and at most B scenes
     (a scene too large for any budget forms a group of its own)."""
-    limits = _limits(budgets, slots)
+    limits = _limits(budgets, full)
     n = len(sizes["lanes"])
     group: list[int] = []
     used = {f: np.zeros(sizes[f].shape[1], np.int64) for f in BUDGET_FIELDS}
@@ -326,9 +316,9 @@ def greedy_groups(sizes: dict[str, np.ndarray], budgets: EdgeBudgets, slots: Slo
         yield np.array(group)
 
 
-def grown(budgets: EdgeBudgets, sizes: dict[str, np.ndarray], slots: Slots) -> EdgeBudgets:
+def grown(budgets: EdgeBudgets, sizes: dict[str, np.ndarray], full: EdgeBudgets) -> EdgeBudgets:
     """``budgets`` enlarged (to a multiple of ROUND) where one group of scenes needs more."""
-    limits = _limits(budgets, slots)
+    limits = _limits(budgets, full)
     need = {f: int(sizes[f].sum(0).max()) for f in BUDGET_FIELDS}
     if all(need[f] <= limits[f] for f in BUDGET_FIELDS):
         return budgets
@@ -344,10 +334,10 @@ def eval_batches(
     nothing is ever dropped; short batches are padded with empty scenarios."""
     B = budgets.batch_size
     sizes = scene_sizes(data)
-    slots = node_slots(data, B)
-    for idx in greedy_groups(sizes, budgets, slots):
+    full = full_budgets(data, B)
+    for idx in greedy_groups(sizes, budgets, full):
         mine = {f: v[idx] for f, v in sizes.items()}
-        batch = pack(pad_rows(take(data, idx), B), grown(budgets, mine, slots))
+        batch = pack(pad_rows(take(data, idx), B), grown(budgets, mine, full))
         if batch["overflow"] or batch["agent_mask"].sum() != mine["agents"].sum():
             raise AssertionError("an evaluation batch dropped agents or edges")  # greedy's job
         yield idx, batch
