@@ -322,6 +322,7 @@ def test_a_packaged_model_loads_and_forecasts_like_its_run(trained_run, av2_samp
         "calibration.json",
         "config.json",
         "edge_budgets.json",
+        "environment.json",
         "model.json",
         "params.npz",
     ]

@@ -20,6 +20,7 @@ import numpy as np
 from hgcrn_jax.checkpoints import quiet_checkpoint_logs
 from hgcrn_jax.errors import OutputError, UserError
 from hgcrn_jax.fsutil import ensure_dir, write_bytes_atomic, write_json_atomic
+from hgcrn_jax.provenance import ENVIRONMENT_FILE
 from hgcrn_jax.runs import (
     BUCKETS_FILE,
     BUDGETS_FILE,
@@ -68,7 +69,7 @@ def _write(run: Path, model, out: Path) -> None:
     buf = io.BytesIO()
     np.savez_compressed(buf, **flatten(model.params))
     write_bytes_atomic(out / PARAMS_FILE, buf.getvalue())
-    for name in (CONFIG_FILE, BUDGETS_FILE, CALIBRATION_FILE, BUCKETS_FILE):
+    for name in (CONFIG_FILE, BUDGETS_FILE, CALIBRATION_FILE, BUCKETS_FILE, ENVIRONMENT_FILE):
         if (run / name).is_file():
             shutil.copyfile(run / name, out / name)
     if (run / PLUGIN_DIR).is_dir():

@@ -7,6 +7,8 @@ checkpoints, and loading a trained model from it for inference (eval, the API).
     calibration.json     the softmax temperature and where it was fitted
     checkpoints/, best/  orbax checkpoints (see ``checkpoints``)
     log.jsonl            one row per epoch
+    environment.json     library versions, code revision and machine of each training
+                         invocation (``provenance``)
 
 A model folder (``package.py``) holds the same JSON files and, instead of checkpoints,
 ``params.npz``: the best parameters, pickle-free. It loads the same way.

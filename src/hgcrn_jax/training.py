@@ -53,6 +53,7 @@ from hgcrn_jax.pipeline import (
     take,
     train_batches,
 )
+from hgcrn_jax.provenance import record_environment
 from hgcrn_jax.runs import BUCKETS_FILE, LOG_FILE, prepare_run, write_buckets, write_temperature
 from hgcrn_jax.shards import load_split
 
@@ -434,6 +435,7 @@ def train(
         budgets = prepare_run(run, cfg, fit)
         if not (run / BUCKETS_FILE).is_file():  # batch-1 inference shapes, fitted once
             write_buckets(run, fit_buckets(fit_sample()))
+        record_environment(run)  # the versions this invocation trains with
     distributed.barrier("run directory prepared")
     if not primary:
         budgets = prepare_run(run, cfg, fit)

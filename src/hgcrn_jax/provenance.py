@@ -1,0 +1,104 @@
+"""What made a run: the versions of the libraries behind its numbers, the code revision
+and the machine, recorded once per training invocation (a resumed run may have been
+continued under other versions, and a table built from it should say so).
+
+    environment.json     [{"started": ..., "packages": {...}, "git": ..., ...}, ...]
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+import subprocess
+import time
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+from hgcrn_jax.errors import CorruptFileError
+from hgcrn_jax.fsutil import write_json_atomic
+
+ENVIRONMENT_FILE = "environment.json"
+PACKAGES = (
+    "hgcrn_jax",
+    "jax",
+    "jaxlib",
+    "flax",
+    "optax",
+    "orbax-checkpoint",
+    "numpy",
+    "scipy",
+    "pandas",
+    "scikit-learn",
+)
+
+
+def _version(name: str) -> str | None:
+    try:
+        return metadata.version(name)
+    except metadata.PackageNotFoundError:
+        return None
+
+
+def git_revision(where: Path | None = None) -> str | None:
+    """The commit of the checkout this package was imported from (with ``-dirty`` when it
+    has uncommitted changes), or None outside a git checkout."""
+    where = where or Path(__file__).resolve().parent
+    try:
+        rev = subprocess.run(
+            ["git", "-C", str(where), "describe", "--always", "--dirty", "--abbrev=12"],
+            capture_output=True,
+            text=True,
+            timeout=10,
+            check=True,
+        ).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return rev or None
+
+
+def _cpu() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+def environment() -> dict[str, Any]:
+    """This process's library versions, code revision, accelerator and machine."""
+    import jax
+
+    return {
+        "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "python": platform.python_version(),
+        "packages": {p: _version(p) for p in PACKAGES},
+        "git": git_revision(),
+        "backend": jax.default_backend(),
+        "devices": [d.device_kind for d in jax.local_devices()],
+        "cpu": _cpu(),
+        "platform": platform.platform(),
+    }
+
+
+def read_environment(run: Path) -> list[dict[str, Any]]:
+    """The entries recorded in ``run`` (oldest first); none for a run made before them."""
+    path = run / ENVIRONMENT_FILE
+    if not path.is_file():
+        return []
+    try:
+        entries = json.loads(path.read_text())
+    except ValueError as err:
+        raise CorruptFileError(path, f"the run's environment record is not JSON ({err})") from err
+    if not isinstance(entries, list):
+        raise CorruptFileError(path, "the run's environment record is not a list of entries")
+    return entries
+
+
+def record_environment(run: Path) -> dict[str, Any]:
+    """Append this invocation's environment to ``run``'s record and return it."""
+    entry = environment()
+    write_json_atomic(run / ENVIRONMENT_FILE, [*read_environment(run), entry])
+    return entry

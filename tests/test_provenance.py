@@ -1,0 +1,37 @@
+"""A run records the library versions, code revision and machine it was trained with
+(provenance.py), one entry per training invocation."""
+
+from __future__ import annotations
+
+import json
+
+import jax
+import numpy as np
+import pytest
+
+from hgcrn_jax.errors import CorruptFileError
+from hgcrn_jax.provenance import ENVIRONMENT_FILE, read_environment, record_environment
+
+
+def test_a_trained_run_records_the_versions_it_was_trained_with(trained_run):
+    entries = read_environment(trained_run)
+    assert len(entries) == 1
+    e = entries[0]
+    assert e["packages"]["jax"] == jax.__version__
+    assert e["packages"]["numpy"] == np.__version__
+    assert e["backend"] == jax.default_backend() and e["devices"]
+    assert e["python"].count(".") == 2
+
+
+def test_each_invocation_adds_an_entry_and_a_broken_record_is_refused(tmp_path):
+    assert read_environment(tmp_path) == []
+    first = record_environment(tmp_path)
+    record_environment(tmp_path)
+    entries = json.loads((tmp_path / ENVIRONMENT_FILE).read_text())
+    assert len(entries) == 2 and entries[0] == first
+    (tmp_path / ENVIRONMENT_FILE).write_text("[{")
+    with pytest.raises(CorruptFileError, match="environment.json: the run's environment record"):
+        record_environment(tmp_path)
+    (tmp_path / ENVIRONMENT_FILE).write_text('{"jax": "0.4"}')
+    with pytest.raises(CorruptFileError, match="not a list"):
+        read_environment(tmp_path)
