@@ -24,6 +24,7 @@ from hgcrn_jax.config import override, preset
 from hgcrn_jax.fsutil import write_bytes_atomic, write_json_atomic
 from hgcrn_jax.inference import evaluate
 from hgcrn_jax.metrics import METRIC_COLUMNS, OFFROAD_DISTANCE
+from hgcrn_jax.provenance import read_environment
 from hgcrn_jax.runs import CALIBRATION_FILE, train_seconds
 from hgcrn_jax.training import recalibrate, train
 
@@ -96,6 +97,10 @@ def _rows() -> dict[str, tuple[str, list[str], str]]:
 
 
 ROWS: dict[str, tuple[str, list[str], str]] = _rows()
+# The standard recipe (``make standard``): the default recipe, wider, deeper and trained
+# three times as long; a row of the same table so that it is scored the same way.
+STANDARD_ROW = "standard"
+ROWS[STANDARD_ROW] = ("standard", [], "the default at d=64, 3 GCM layers, 24 epochs, lr 1e-3")
 METRICS = METRIC_COLUMNS
 PAIRED = "ranked_by_probability"  # a row's runs scored again with model.top_mode=probability
 TRUST = ("offroad_endpoints", "backwards_modes")
@@ -112,6 +117,7 @@ def run_one(name: str, seed: int, data: Path, runs: Path, log, real: Path | None
     if res is None:
         train(cfg, data, run, log=log)
         res = {"row": name, "seed": seed, "train_seconds": round(train_seconds(run), 1)}
+        res["environment"] = read_environment(run)  # the versions behind its numbers
         stale = True
     else:  # calibrated before the temperature followed the best checkpoint: refit it
         stale = "checkpoint_step" not in json.loads((run / CALIBRATION_FILE).read_text())
@@ -242,7 +248,9 @@ def main(argv: list[str] | None = None) -> int:
         "agent's current position (`metrics`). The rows up to smooth_paths rank modes by "
         "probability; top_mode builds on road (smooth_paths measured worse); lane_goals "
         "and road_all each build on top_mode, lane_candidates on lane_goals. The default "
-        f"recipe (what `make train` trains): {DEFAULT_ROW}.",
+        f"recipe (what `make train` trains): {DEFAULT_ROW}; {STANDARD_ROW} is the standard "
+        "recipe (`make standard`: the standard preset, the default recipe at d=64, 3 GCM "
+        "layers and 24 epochs).",
         "",
     ]
     everyone = [r for rs in results.values() for r in rs]

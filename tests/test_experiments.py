@@ -24,7 +24,7 @@ def test_every_sweep_variant_is_a_valid_configuration():
 def test_the_quality_tables_default_row_is_what_make_train_trains():
     """The row the quality table calls the default recipe is the tiny preset as shipped:
     changing a default without the table (or the table without the default) fails here."""
-    from experiments.quality import DEFAULT_ROW, ROWS
+    from experiments.quality import DEFAULT_ROW, ROWS, STANDARD_ROW
     from hgcrn_jax.config import override, preset
 
     base, extra, _ = ROWS[DEFAULT_ROW]
@@ -33,6 +33,12 @@ def test_the_quality_tables_default_row_is_what_make_train_trains():
     for name, (b, e, _) in ROWS.items():
         if name != DEFAULT_ROW:
             assert override(preset(b), e) != preset("tiny"), name
+    # the standard row is what `make standard` trains: the tiny default, only larger
+    base, extra, _ = ROWS[STANDARD_ROW]
+    standard = override(preset(base), extra)
+    assert standard == preset("standard")
+    assert standard.graph == preset("tiny").graph
+    assert standard.model.decoder == preset("tiny").model.decoder
 
 
 def test_the_quick_modeling_sweep_writes_its_table(tiny_processed, tmp_path):
