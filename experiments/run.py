@@ -7,7 +7,15 @@ paper-style table, a JSON and a bar plot.
 
 Each (variant, seed) is a run directory ``<runs>/<sweep>/<variant>-s<seed>`` with a
 ``sweep_result.json`` once it is trained and evaluated; rerunning the command skips
-those and resumes the interrupted ones, so a sweep can span sessions. ``--jobs N`` runs N
+those and resumes the interrupted ones, so a sweep can span sessions. Every finished
+result (its configuration and per-scene errors included) is also kept in
+``<out>/<sweep>-runs.json``, which is committed with the table: a later checkout without
+the run directories rebuilds the table from it and trains only what is missing (delete
+it to train everything again). A kept result whose configuration is not the variant's
+any more is trained again, never reused (the ensemble sweep needs its members' run
+directories and always uses those). The
+table, JSON and plot are rewritten after every finished run, so a partial sweep shows
+what it has. ``--jobs N`` runs N
 variants at once in separate processes (each with 1/N of the cores). A variant with other
 graph settings gets its data preprocessed once, from the raw splits the default data was
 built from. ``--quick`` runs the whole sweep at toy size (``sweeps.QUICK``).
@@ -121,31 +129,68 @@ def _folder(sweep_name: str, quick: bool) -> str:
     return f"{sweep_name}-quick" if quick else sweep_name
 
 
+def _key(vname: str, seed: int) -> str:
+    return f"{_slug(vname)}-s{seed}"
+
+
+def _variant(sweep_name: str, vname: str) -> Variant:
+    return next(x for x in SWEEPS[sweep_name].variants if x.name == vname)
+
+
 def run_one(job: tuple) -> dict:
     """Train and evaluate one (variant, seed); return its result (also written)."""
     sweep_name, vname, seed, quick, data, runs = job
     from hgcrn_jax.checkpoints import quiet_checkpoint_logs
+    from hgcrn_jax.errors import SchemaMismatchError
     from hgcrn_jax.fsutil import write_json_atomic
-    from hgcrn_jax.runs import train_seconds
+    from hgcrn_jax.provenance import read_environment
+    from hgcrn_jax.runs import CONFIG_FILE, read_config, train_seconds
     from hgcrn_jax.training import train
 
     quiet_checkpoint_logs()
-    v = next(x for x in SWEEPS[sweep_name].variants if x.name == vname)
-    cfg = variant_config(v, seed, quick)
-    run = runs / _folder(sweep_name, quick) / f"{_slug(vname)}-s{seed}"
+    cfg = variant_config(_variant(sweep_name, vname), seed, quick)
+    run = runs / _folder(sweep_name, quick) / _key(vname, seed)
     done = run / RESULT
     if done.is_file():
-        return json.loads(done.read_text())
+        if read_config(run) != cfg:  # a result of another recipe is not this variant's
+            raise SchemaMismatchError(
+                run / CONFIG_FILE,
+                f"the run holds another configuration than {vname!r} now builds; "
+                "move it away to train the variant again",
+            )
+        res = json.loads(done.read_text())
+        res.setdefault("config", cfg.to_dict())  # a result written before it was recorded
+        return res
     root = data_for(cfg, data, runs / _folder(sweep_name, quick))
     train(cfg, root, run, log=lambda *_: None)
     res = {
         "variant": vname,
         "seed": seed,
         "train_seconds": train_seconds(run),  # summed over resumed invocations
+        "config": cfg.to_dict(),
+        "environment": read_environment(run),
         **_evaluate(run, root),
     }
     write_json_atomic(done, res)
     return res
+
+
+def kept_result(store: dict, job: tuple) -> dict | None:
+    """The result ``store`` keeps for ``job``, if it was trained with the configuration
+    the variant builds now (else None: it is trained again)."""
+    from hgcrn_jax.config import Config
+
+    sweep_name, vname, seed, quick, _, _ = job
+    r = store.get(_key(vname, seed))
+    if r is None or "config" not in r:
+        return None
+    try:
+        same = Config.from_dict(r["config"]) == variant_config(
+            _variant(sweep_name, vname), seed, quick
+        )
+    except (KeyError, TypeError, ValueError):  # a configuration of an older version
+        same = False
+    return r if same else None
 
 
 def _fmt(v: list[float]) -> str:
@@ -277,14 +322,40 @@ def main(argv: list[str] | None = None) -> int:
         for v in sweep.variants
         for s in seeds
     ]
+    suffix = "-quick" if args.quick else ""
+    store_file = args.out / f"{sweep.name}{suffix}-runs.json"
+    store = json.loads(store_file.read_text()) if store_file.is_file() else {}
     results: dict[str, list[dict]] = {v.name: [] for v in sweep.variants}
+    todo = []
+    for job in jobs:
+        run = args.runs / _folder(sweep.name, args.quick) / _key(job[1], job[2])
+        fresh = sweep.name == "ensemble" or (run / RESULT).is_file()
+        r = None if fresh else kept_result(store, job)
+        if r is None:
+            todo.append(job)
+        else:
+            results[r["variant"]].append(r)
+    if any(results.values()):
+        write_outputs(sweep, results, args, seeds)
     # every graph setting's data is built here first: parallel jobs must not build the
     # same folder at once
     for v in sweep.variants:
-        data_for(
-            variant_config(v, 0, args.quick), args.data, args.runs / _folder(sweep.name, args.quick)
-        )
-    if args.jobs > 1:
+        if any(job[1] == v.name for job in todo):
+            data_for(
+                variant_config(v, 0, args.quick),
+                args.data,
+                args.runs / _folder(sweep.name, args.quick),
+            )
+
+    def finished(r: dict) -> None:
+        from hgcrn_jax.fsutil import write_json_atomic
+
+        results[r["variant"]].append(r)
+        store[_key(r["variant"], r["seed"])] = r
+        write_json_atomic(store_file, store)
+        write_outputs(sweep, results, args, seeds)
+
+    if args.jobs > 1 and len(todo) > 1:
         os.environ["XLA_FLAGS"] = (
             os.environ.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false"
         ).strip()
@@ -296,15 +367,24 @@ def main(argv: list[str] | None = None) -> int:
             initializer=exit_with_parent,
             initargs=(os.getpid(),),
         ) as pool:
-            for r in pool.map(run_one, jobs):
-                results[r["variant"]].append(r)
+            for r in pool.map(run_one, todo):
+                finished(r)
     else:
-        for job in jobs:
+        for job in todo:
             print(f"{sweep.name}: {job[1]} seed {job[2]}", file=sys.stderr)
-            r = run_one(job)
-            results[r["variant"]].append(r)
+            finished(run_one(job))
+    md = write_outputs(sweep, results, args, seeds, final=True)
+    print("\n".join(md))
+    return 0
+
+
+def write_outputs(sweep: Sweep, results: dict[str, list[dict]], args, seeds, final=False):
+    """Write the sweep's table, JSON and plot from the results so far (the ensemble's
+    rows only once every member is trained: ``final``); return the table's lines."""
     from hgcrn_jax.fsutil import write_bytes_atomic, write_json_atomic
 
+    for rs in results.values():
+        rs.sort(key=lambda r: r["seed"])
     suffix = "-quick" if args.quick else ""
     md = [f"## {sweep.title}", ""]
     present = splits(args.data)
@@ -316,14 +396,14 @@ def main(argv: list[str] | None = None) -> int:
         "seeds": seeds,
         "results": {
             n: [
-                {k: v for k, v in r.items() if k not in SPLITS}
+                {k: v for k, v in r.items() if k not in (*SPLITS, "config")}
                 | {s: r[s]["metrics"] for s in present}
                 for r in rs
             ]
             for n, rs in results.items()
         },
     }
-    if sweep.name == "ensemble":
+    if sweep.name == "ensemble" and final:
         ens = ensemble_rows(sweep, args.runs, args.data, args.quick)
         summary["ensemble"] = ens
         # the best single member is chosen on val (else on the first split), never on
@@ -355,8 +435,7 @@ def main(argv: list[str] | None = None) -> int:
     write_bytes_atomic(args.out / f"{sweep.name}{suffix}.md", "\n".join(md).encode())
     write_json_atomic(args.out / f"{sweep.name}{suffix}.json", summary)
     plot(sweep, results, args.out / f"{sweep.name}{suffix}.png")
-    print("\n".join(md))
-    return 0
+    return md
 
 
 if __name__ == "__main__":

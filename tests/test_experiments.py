@@ -7,6 +7,7 @@ import json
 import numpy as np
 import pytest
 
+from experiments.run import kept_result
 from experiments.run import main as run_main
 from experiments.sweeps import SWEEPS
 
@@ -58,6 +59,26 @@ def test_the_quick_modeling_sweep_writes_its_table(tiny_processed, tmp_path):
     stamps = {p: p.stat().st_mtime_ns for p in runs.rglob("sweep_result.json")}
     assert run_main([*argv, "--runs", str(runs), "--out", str(out)]) == 0
     assert stamps == {p: p.stat().st_mtime_ns for p in runs.rglob("sweep_result.json")}
+    # a checkout without the run directories rebuilds the same table from the kept
+    # results, training nothing
+    store = json.loads((out / "modeling-quick-runs.json").read_text())
+    assert sorted(store) == [
+        "HeteroGCN-s0",
+        "HeteroGCN-static-s0",
+        "HomoGCN-s0",
+        "HomoGCN-static-s0",
+    ]
+    elsewhere = tmp_path / "other-runs"
+    assert run_main([*argv, "--runs", str(elsewhere), "--out", str(out)]) == 0
+    assert (out / "modeling-quick.md").read_text() == md
+    assert not elsewhere.exists()
+    # a kept result of another configuration is not this variant's: it would be trained
+    job = ("modeling", "HomoGCN", 0, True, tiny_processed, elsewhere)
+    assert kept_result(store, job) is store["HomoGCN-s0"]
+    store["HomoGCN-s0"]["config"]["model"]["hidden"] += 8
+    assert kept_result(store, job) is None
+    del store["HomoGCN-s0"]["config"]
+    assert kept_result(store, job) is None
 
 
 def test_the_e1_depth_report_reads_a_real_scene(av2_sample_dir, tmp_path):
