@@ -279,8 +279,11 @@ def test_model_output_shapes_and_no_cross_talk_between_scenarios(trainer_and_dat
 
 
 def test_the_encoder_on_packed_agent_rows_forecasts_as_on_every_agent_slot(trainer_and_data):
-    """The same four scenes packed with one row per agent slot (B x A) and with exactly
-    their real agents' rows: the real agents' forecasts and the loss are the same."""
+    """The same four scenes packed with one row per agent slot (B x A), with exactly
+    their real agents' rows, and each alone: the real agents' forecasts and the loss are
+    the same. Alone, a scene's rows are its slots; in the batch, the rows of scenes 1-3
+    are not (their real agents follow the earlier scenes' real agents), so a row read as
+    a slot anywhere gives another agent's forecast."""
     from hgcrn_jax.pipeline import full_budgets, pack, take
     from hgcrn_jax.training import Trainer
 
@@ -299,6 +302,20 @@ def test_the_encoder_on_packed_agent_rows_forecasts_as_on_every_agent_slot(train
     m = rows["agent_mask"]
     np.testing.assert_allclose(np.asarray(t_tight)[m], np.asarray(t_wide)[m], rtol=1e-4, atol=1e-3)
     np.testing.assert_allclose(np.asarray(s_tight)[m], np.asarray(s_wide)[m], rtol=1e-4, atol=1e-4)
+    for j in range(4):
+        one = take(data, np.array([j]))
+        alone = pack(one, full_budgets(one, 1))
+        n = int(one["agent_mask"].sum())  # alone, rows are slots: its agents fill 0..n-1
+        np.testing.assert_array_equal(alone["agent_slots"][:n], np.arange(n))
+        np.testing.assert_array_equal(np.nonzero(one["agent_mask"][0])[0], np.arange(n))
+        t_one, s_one = trainer.predict(state["params"], alone)
+        mj = m[j]
+        np.testing.assert_allclose(
+            np.asarray(t_tight)[j][mj], np.asarray(t_one)[0][mj], rtol=1e-4, atol=1e-3
+        )
+        np.testing.assert_allclose(
+            np.asarray(s_tight)[j][mj], np.asarray(s_one)[0][mj], rtol=1e-4, atol=1e-4
+        )
     _, parts_tight = trainer.train_step(jax.tree.map(jnp.copy, state), packed)
     _, parts_wide = trainer.train_step(state, wide)  # (the step donates its state)
     np.testing.assert_allclose(float(parts_tight["loss"]), float(parts_wide["loss"]), rtol=1e-4)
