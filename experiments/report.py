@@ -7,21 +7,14 @@ import platform
 from pathlib import Path
 
 from hgcrn_jax.fsutil import write_bytes_atomic, write_json_atomic
+from hgcrn_jax.provenance import cpu_name
 
 OUT = Path("bench_results")
 
 
 def machine() -> dict:
-    cpu = "unknown"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
     return {
-        "cpu": cpu,
+        "cpu": cpu_name(),
         "cores": os.cpu_count(),
         "python": platform.python_version(),
         "platform": platform.platform(),

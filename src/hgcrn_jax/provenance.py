@@ -57,7 +57,8 @@ def git_revision(where: Path | None = None) -> str | None:
     return rev or None
 
 
-def _cpu() -> str:
+def cpu_name() -> str:
+    """The CPU's model name (from /proc/cpuinfo where there is one)."""
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
             if line.startswith("model name"):
@@ -78,7 +79,7 @@ def environment() -> dict[str, Any]:
         "git": git_revision(),
         "backend": jax.default_backend(),
         "devices": [d.device_kind for d in jax.local_devices()],
-        "cpu": _cpu(),
+        "cpu": cpu_name(),
         "platform": platform.platform(),
     }
 
