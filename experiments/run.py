@@ -13,9 +13,8 @@ result (its configuration and per-scene errors included) is also kept in
 the run directories rebuilds the table from it and trains only what is missing (delete
 it to train everything again). A kept result whose configuration is not the variant's
 any more is trained again, never reused (the ensemble sweep needs its members' run
-directories and always uses those). The
-table, JSON and plot are rewritten after every finished run, so a partial sweep shows
-what it has. ``--jobs N`` runs N
+directories and always uses those). The table, JSON and plot are rewritten after every
+finished run, so a partial sweep shows what it has. ``--jobs N`` runs N
 variants at once in separate processes (each with 1/N of the cores). A variant with other
 graph settings gets its data preprocessed once, from the raw splits the default data was
 built from. ``--quick`` runs the whole sweep at toy size (``sweeps.QUICK``).

@@ -40,10 +40,13 @@ def _version(name: str) -> str | None:
         return None
 
 
-def git_revision(where: Path | None = None) -> str | None:
+def git_revision() -> str | None:
     """The commit of the checkout this package was imported from (with ``-dirty`` when it
-    has uncommitted changes), or None outside a git checkout."""
-    where = where or Path(__file__).resolve().parent
+    has uncommitted changes), or None when it was not imported from one (an installed
+    wheel: its folder is no ``src/hgcrn_jax`` beside a ``pyproject.toml``)."""
+    where = Path(__file__).resolve().parents[2]
+    if not (where / "pyproject.toml").is_file():
+        return None
     try:
         rev = subprocess.run(
             ["git", "-C", str(where), "describe", "--always", "--dirty", "--abbrev=12"],
