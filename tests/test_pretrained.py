@@ -29,7 +29,11 @@ def test_the_standard_model_ships_and_loads(shipped):
     assert shipped.cfg.preset == "standard" and shipped.cfg.model.hidden == 64
     n = sum(np.size(v) for v in jax.tree.leaves(shipped.params))
     assert n == info["parameters"]
-    assert 0.5 < shipped.temperature < 5.0  # fitted on val, not the default of 1
+    # the temperature was fitted on val for these parameters, not left at the default of 1
+    cal = json.loads((pretrained.path() / "calibration.json").read_text())
+    assert cal["checkpoint_step"] == info["checkpoint"]["step"]
+    assert shipped.temperature == cal["temperature"] != 1.0
+    assert 0.1 < shipped.temperature < 10.0
     with pytest.raises(MissingFileError, match="no shipped model 'nope'"):
         pretrained.path("nope")
 
