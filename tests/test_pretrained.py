@@ -62,8 +62,8 @@ def test_the_shipped_model_follows_a_car_down_a_straight_road(shipped):
     ends = traj[0, :, -1]  # (K, 2) the focal car's six endpoints
     assert (ends[:, 0] > 20.0).all() and (np.abs(ends[:, 1]) < 3.0).all()  # ahead, on its road
     assert np.linalg.norm(ends - truth[-1], axis=-1).min() < 4.0  # the truth drives 60 m
-    # (its top mode still brakes here, 40 m of 60, and its most probable one 34 m: the
-    # README's results of the standard recipe say so)
+    # (its top mode ends 58.5 m ahead, 2.6 m to the side; its most probable one 73.8 m:
+    # the README's results of the standard recipe say so)
 
 
 def test_eval_without_a_checkpoint_uses_the_shipped_model(
