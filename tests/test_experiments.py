@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import re
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -34,12 +36,21 @@ def test_the_quality_tables_default_row_is_what_make_train_trains():
     for name, (b, e, _) in ROWS.items():
         if name != DEFAULT_ROW:
             assert override(preset(b), e) != preset("tiny"), name
-    # the standard row is what `make standard` trains: the tiny default, only larger
-    base, extra, _ = ROWS[STANDARD_ROW]
-    standard = override(preset(base), extra)
-    assert standard == preset("standard")
-    assert standard.graph == preset("tiny").graph
-    assert standard.model.decoder == preset("tiny").model.decoder
+    # the standard row is what `make standard` trains (--preset standard, no overrides):
+    # the tiny default, only larger, as its description says
+    base, extra, text = ROWS[STANDARD_ROW]
+    assert (base, extra) == ("standard", [])
+    standard, tiny = preset("standard"), preset("tiny")
+    assert standard.graph == tiny.graph
+    assert (
+        replace(standard.model, hidden=tiny.model.hidden, num_gcm_layers=tiny.model.num_gcm_layers)
+        == tiny.model
+    )
+    said = re.search(r"d=(\d+), (\d+) GCM layers, (\d+) epochs, lr ([0-9.e-]+)", text)
+    assert said, text
+    m, t = standard.model, standard.train
+    assert [int(v) for v in said.groups()[:3]] == [m.hidden, m.num_gcm_layers, t.epochs]
+    assert float(said.group(4)) == t.lr
 
 
 def test_the_quick_modeling_sweep_writes_its_table(tiny_processed, tmp_path):
