@@ -6,8 +6,9 @@ test against constant velocity on the same agents, and write one before/after ta
 
 Every (row, seed) is its own run directory under ``--runs``; a finished run (its eval
 JSONs exist) is not trained again and an interrupted one resumes, so the table can be
-built up across sessions. Rows are named configurations (``ROWS``): each adds one change
-to the row before it, which is what makes the table a before/after record.
+built up over several interrupted runs. Rows are named configurations (``ROWS``): each
+adds one change to the row before it, which is what makes the table a before/after
+record.
 """
 
 from __future__ import annotations

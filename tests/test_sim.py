@@ -245,10 +245,8 @@ def test_focal_mining_prefers_turns_junctions_and_lane_changes():
     lanes = np.zeros((2, T), np.int64)
     lanes[1, 40:60] = 1  # through a junction lane
     win = Window(0, np.arange(2), xy, heading, speed, np.ones((2, T), bool), lanes)
-    names = np.array(["e1_0", ":j_0"])
     score, parts = interest(
         win, np.array([False, True]), np.array(["e1", ":j"]), np.array(["car", "car"]), obs
     )
     assert score[1] > score[0] + 1.5
     assert parts["turn"][1] == 1.0 and parts["junction"][1] == 1.0 and parts["turn"][0] == 0.0
-    assert len(names) == 2
