@@ -162,6 +162,41 @@ def test_split_iteration_skips_bad_and_goes_on(av2_sample_dir, tmp_path):
     assert got[1][1].num_tracks == 58
 
 
+@pytest.mark.parametrize(
+    "column, value",
+    [("num_timestamps", None), ("position_x", "north")],
+)
+def test_unreadable_values_are_an_input_error_naming_the_file(sample_copy, column, value):
+    def spoil(df):
+        df[column] = df[column].astype(object if value is None else str)
+        df.loc[df.index[:2], column] = value
+        return df
+
+    p = _edit_parquet(sample_copy, spoil)
+    with pytest.raises(errors.InvalidValuesError, match="unreadable values") as info:
+        av2.read_scenario_dir(sample_copy)
+    assert p.name in str(info.value) and "\n" not in str(info.value)
+
+
+def test_split_iteration_goes_on_after_every_kind_of_bad_scenario(av2_sample_dir, tmp_path):
+    """Each InputError of one scenario (here an unknown object type and a missing focal
+    track) is yielded for that scenario, and the scenarios after it are still read."""
+    for name in ("a_hovercraft", "b_no_focal", "c_good"):
+        shutil.copytree(av2_sample_dir, tmp_path / name)
+
+    def hovercraft(df):
+        df.loc[df.track_id == "138951", "object_type"] = "hovercraft"
+        return df
+
+    _edit_parquet(tmp_path / "a_hovercraft", hovercraft)
+    _edit_parquet(tmp_path / "b_no_focal", lambda df: df[df.track_id != "138951"])
+    got = list(av2.iter_split(tmp_path))
+    assert [d.name for d, _, _ in got] == ["a_hovercraft", "b_no_focal", "c_good"]
+    assert isinstance(got[0][1], errors.UnknownObjectTypeError)
+    assert isinstance(got[1][1], errors.MissingFocalTrackError)
+    assert got[2][1].num_tracks == 58
+
+
 def test_atomic_write_leaves_nothing_on_failure(tmp_path):
     target = tmp_path / "x.bin"
     with pytest.raises(RuntimeError), atomic_path(target) as tmp:

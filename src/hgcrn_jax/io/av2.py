@@ -19,10 +19,12 @@ import pyarrow.parquet as pq
 
 from hgcrn_jax.errors import (
     CorruptFileError,
+    InputError,
     InvalidValuesError,
     MissingFileError,
     MissingFocalTrackError,
     UnknownObjectTypeError,
+    UserError,
 )
 from hgcrn_jax.fsutil import atomic_path, write_bytes_atomic
 from hgcrn_jax.scenario import (
@@ -99,7 +101,7 @@ def iter_split(
     for d in list_scenario_dirs(split_dir):
         try:
             scen, lmap = read_scenario_dir(d)
-        except (InvalidValuesError, MissingFileError, CorruptFileError) as err:
+        except InputError as err:  # any problem of this scenario's files: skip it
             yield d, err, None
             continue
         yield d, scen, lmap
@@ -122,6 +124,16 @@ def read_scenario(path: str | Path) -> Scenario:
         raise CorruptFileError(path, f"missing columns {missing}")
     if table.num_rows == 0:
         raise CorruptFileError(path, "no rows")
+    try:
+        return _scenario(path, table)
+    except UserError:
+        raise
+    except (TypeError, ValueError, pa.ArrowException) as err:  # nulls, text in a number column
+        raise InvalidValuesError(path, f"unreadable values ({type(err).__name__}: {err})") from err
+
+
+def _scenario(path: Path, table: pa.Table) -> Scenario:
+    """The dense Scenario of a parquet table that has every column of the schema."""
 
     def col(name: str) -> np.ndarray:
         return table.column(name).to_numpy(zero_copy_only=False)
