@@ -440,6 +440,11 @@ def test_config_overrides_are_typed():
         Config.from_dict({**d, "model": {**d["model"], "motion_encoder": True}})
     with pytest.raises(ValueError, match="model.hidden=64.0 is not of type int"):
         ModelConfig(hidden=64.0)
+    with pytest.raises(ValueError, match="graph.tau=3 must be a positive divisor"):
+        override(cfg, ["graph.tau=3"])  # 50 steps are not whole snapshots of 3
+    with pytest.raises(ValueError, match="graph.tau=0"):
+        override(cfg, ["graph.tau=0"])
+    assert override(cfg, ["graph.tau=10"]).graph.num_snapshots == 5
     g = GraphConfig(lane_radius=60)
     assert isinstance(g.lane_radius, float) and g == GraphConfig(lane_radius=60.0)
 

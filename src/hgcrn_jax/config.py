@@ -60,6 +60,12 @@ class GraphConfig:
 
     def __post_init__(self) -> None:
         _check_choices("graph", self)
+        # snapshots are whole: P = num_observed / tau (AV2 50 / 5 = 10, AV1 20 / 5 = 4)
+        if self.tau < 1 or self.num_observed % self.tau:
+            raise ValueError(
+                f"graph.tau={self.tau} must be a positive divisor of "
+                f"graph.num_observed={self.num_observed} (snapshots of tau steps)"
+            )
 
     @property
     def horizon_s(self) -> float:
