@@ -17,13 +17,14 @@ centerline is kept), become one pruned-style vector map,
 from __future__ import annotations
 
 import argparse
+import shutil
 import sys
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
-from hgcrn_jax.errors import MissingFileError, UserError
+from hgcrn_jax.errors import InputError, InvalidValuesError, MissingFileError, UserError
 from hgcrn_jax.fsutil import write_json_atomic
 from hgcrn_jax.io import av1, av2
 from hgcrn_jax.scenario import LaneMap, LaneSegment, Scenario
@@ -37,9 +38,15 @@ def av1_window(scen: Scenario) -> Scenario:
     lo = scen.num_observed - av1.NUM_OBSERVED
     hi = lo + av1.NUM_STEPS
     if lo < 0 or hi > scen.num_steps:
-        raise ValueError(f"{scen.scenario_id}: too short for a 5 s window")
+        raise InvalidValuesError(
+            scen.scenario_id,
+            f"{scen.num_observed} observed of {scen.num_steps} steps: too short for AV1's "
+            f"{av1.NUM_OBSERVED} observed and {av1.NUM_STEPS - av1.NUM_OBSERVED} future",
+        )
     keep = scen.valid[:, lo:hi].any(1)
-    keep[scen.focal_index] = keep[scen.av_index] = True
+    keep[scen.focal_index] = True
+    if scen.av_index >= 0:  # a scenario may have no AV track (-1): then neither has the CSV
+        keep[scen.av_index] = True
     idx = np.nonzero(keep)[0]
     remap = {int(old): new for new, old in enumerate(idx)}
     return replace(
@@ -52,7 +59,7 @@ def av1_window(scen: Scenario) -> Scenario:
         velocities=scen.velocities[idx, lo:hi],
         valid=scen.valid[idx, lo:hi],
         focal_index=remap[scen.focal_index],
-        av_index=remap[scen.av_index],
+        av_index=remap.get(scen.av_index, -1),
         num_observed=av1.NUM_OBSERVED,
         start_timestamp_ns=scen.start_timestamp_ns + int(lo * 1e8),
     )
@@ -71,17 +78,28 @@ def convert(data: Path, out: Path, log=lambda m: print(m, file=sys.stderr)) -> d
     cities: dict[str, dict[int, LaneSegment]] = {}
     written = {}
     for split, src in roots.items():
+        # the split's CSVs are written beside its folder and replace it whole at the end:
+        # no sequence of an earlier, larger conversion is left numbered after the new ones,
+        # and an interrupted conversion leaves the old split (or none) with its manifest
+        final, partial = out / split / "data", out / split / ".data.partial"
+        shutil.rmtree(partial, ignore_errors=True)
+        partial.mkdir(parents=True)
         n = 0
         for d, scen, lmap in av2.iter_split(src):
-            if isinstance(scen, Exception):
-                log(f"skipped {d.name}: {scen}")
+            try:
+                if isinstance(scen, Exception):
+                    raise scen
+                seq = av1_window(scen)
+            except InputError as err:
+                log(f"skipped {d.name}: {err}")
                 continue
             n += 1
-            av1.write_sequence(
-                av1_window(scen), out / split / "data" / f"{n}.csv", observed_only=split == "test"
-            )
+            av1.write_sequence(seq, partial / f"{n}.csv", observed_only=split == "test")
             _merge(cities.setdefault(scen.city, {}), lmap)
         written[split] = n
+        (out / split / "manifest.json").unlink(missing_ok=True)
+        shutil.rmtree(final, ignore_errors=True)
+        partial.rename(final)
         write_json_atomic(
             out / split / "manifest.json",
             {

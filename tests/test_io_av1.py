@@ -338,3 +338,41 @@ def test_a_city_size_map_is_parsed_once_and_cached(tmp_path, monkeypatch):
     again = av1.load_city_map(tmp_path, "BIG")
     np.testing.assert_array_equal(again.start, first.start)
     assert len(again.crop(again.points[0], 50.0).lane_segments) >= 1
+
+
+def test_to_av1_skips_what_has_no_av1_window_and_replaces_a_split_whole(tmp_path):
+    """A scenario too short for 20 + 30 steps is skipped with its reason, one without an
+    AV track converts without one; converting a smaller split again leaves exactly its
+    own sequences (none numbered after them from the larger run before)."""
+    import shutil
+
+    from data_prep.to_av1 import convert
+    from hgcrn_jax.io import av2
+
+    pos = moving_agents([[-40, 0], [-60, 3.5], [10, 3.5]], [10.0, 8.0, 0.0])
+    full = replace(scenario(pos), track_ids=("0", "1", "AV"))  # AV2 names its AV "AV"
+    scenes = {
+        "a": full,
+        "b_no_av": replace(full, track_ids=("0", "1", "2"), av_index=-1),
+        "c_short": replace(
+            scenario(pos[:, :70]), track_ids=("0", "1", "AV")
+        ),  # 50 observed, 20 future: AV1 needs 30
+        "d": full,
+    }
+    raw = tmp_path / "av2" / "train"
+    for sid, s in scenes.items():
+        av2.write_scenario_dir(replace(s, scenario_id=sid), straight_road(), raw)
+    out, logged = tmp_path / "av1", []
+    assert convert(tmp_path / "av2", out, log=logged.append) == {"train": 3}
+    assert any(m.startswith("skipped c_short:") and "too short" in m for m in logged)
+    data = out / "train" / "data"
+    assert sorted(p.name for p in data.iterdir()) == ["1.csv", "2.csv", "3.csv"]
+    kinds = pd.read_csv(data / "2.csv")["OBJECT_TYPE"]
+    assert "AV" not in set(kinds) and (kinds == "AGENT").any()
+    assert (pd.read_csv(data / "1.csv")["OBJECT_TYPE"] == "AV").any()
+    shutil.rmtree(raw / "d")
+    assert convert(tmp_path / "av2", out, log=logged.append) == {"train": 2}
+    assert sorted(p.name for p in data.iterdir()) == ["1.csv", "2.csv"]
+    assert len(av1.list_sequences(out / "train")) == 2
+    assert json.loads((out / "train" / "manifest.json").read_text())["sequences"] == 2
+    assert sorted(p.name for p in (out / "train").iterdir()) == ["data", "manifest.json"]
