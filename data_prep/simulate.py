@@ -4,7 +4,9 @@
 
 Splits come from different simulation seeds; the test split uses a road network (city)
 that train and val never see. Each run (network, seed) is recorded under
-``<split>/.runs/`` once its scenarios are written, so a rerun continues where it stopped.
+``<split>/.runs/`` once its scenarios are written, with the settings they came from
+(``run_settings``), so a rerun continues where it stopped; a run of other settings is
+simulated again, and scenario folders the split does not take are removed.
 A manifest per split records networks, seeds, SUMO version, counts, skipped runs and
 scenarios with reasons, and the map data attribution.
 """
@@ -12,9 +14,11 @@ scenarios with reasons, and the map data attribution.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import math
 import os
+import shutil
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
@@ -25,9 +29,10 @@ import numpy as np
 from tqdm import tqdm
 
 from data_prep.pool import exit_with_parent, worker_context
+from hgcrn_jax import sim as sim_package
 from hgcrn_jax.errors import InputError
 from hgcrn_jax.fsutil import write_json_atomic
-from hgcrn_jax.io.av2 import write_scenario_dir
+from hgcrn_jax.io.av2 import list_scenario_dirs, write_scenario_dir
 from hgcrn_jax.sim.catalog import NETWORKS, SPLIT_NETWORKS, SPLIT_SEED_BASE
 from hgcrn_jax.sim.run import RunResult, simulate
 from hgcrn_jax.sim.scenarios import WindowConfig
@@ -35,6 +40,22 @@ from hgcrn_jax.sim.traffic import prepare_network, sumo_version
 
 MAX_FAILED_RUNS = 4
 DEFAULT_COUNTS = {"train": 3000, "val": 300, "test": 300}
+
+
+def run_settings(seconds: float, warmup: float) -> dict:
+    """What a finished run's scenarios depend on besides its (network, seed): the run
+    length, the warm-up, the SUMO version and the simulation code (a hash of the
+    ``hgcrn_jax.sim`` sources, which hold the driver models and the windowing). A run
+    recorded with other settings is simulated again, never reused."""
+    digest = hashlib.sha256()
+    for f in sorted(Path(sim_package.__file__).parent.glob("*.py")):
+        digest.update(f.name.encode() + b"\0" + f.read_bytes())
+    return {
+        "sim_seconds": float(seconds),
+        "warmup_s": float(warmup),
+        "sumo_version": sumo_version(),
+        "sim_code": digest.hexdigest()[:16],
+    }
 
 
 def _run_job(args: tuple[str, int, str, float, float]) -> RunResult | tuple[str, int, str]:
@@ -72,6 +93,8 @@ def make_split(
     bar = tqdm(total=count, desc=f"simulate {split}", unit="scen", file=sys.stderr, disable=None)
 
     yields: dict[str, list[int]] = {n: [] for n in nets}  # scenarios per finished run
+    settings = run_settings(seconds, warmup)
+    taken: set[str] = set()
 
     def next_batch() -> list[tuple[str, int]]:
         """Runs for the workers, network by network, so that runs of similar length share
@@ -100,7 +123,9 @@ def make_split(
             marker = runs_dir / f"{net}-{s}.json"
             if marker.exists():
                 rec = json.loads(marker.read_text())
-                if all((split_dir / sid).is_dir() for sid in rec["scenario_ids"]):
+                if rec.get("settings") == settings and all(
+                    (split_dir / sid).is_dir() for sid in rec["scenario_ids"]
+                ):
                     done[(net, s)] = rec
                     continue
             todo.append((net, s, str(work / split), seconds, warmup))
@@ -117,12 +142,13 @@ def make_split(
                     failures += 1
                     continue
                 cap = min(caps[net] - per_net[net], count - written)
-                rec = _write_run(res, split_dir, cap, skipped)
+                rec = {**_write_run(res, split_dir, cap, skipped), "settings": settings}
                 write_json_atomic(runs_dir / f"{net}-{s}.json", rec)
                 # a run that yields nothing (too little traffic) counts towards giving up
                 failures = 0 if rec["scenario_ids"] or cap <= 0 else failures + 1
             take = rec["scenario_ids"][: max(0, min(count - written, caps[net] - per_net[net]))]
             yields[net].append(len(rec["scenario_ids"]))
+            taken.update(take)
             per_net[net] += len(take)
             written += len(take)
             bar.update(len(take))
@@ -134,6 +160,13 @@ def make_split(
             )
             break
     bar.close()
+    # the split folder holds exactly the manifest's scenarios: folders of a larger or
+    # interrupted earlier run, or of other settings, would be read as this split's
+    stale = [d for d in list_scenario_dirs(split_dir) if d.name not in taken]
+    for d in stale:
+        shutil.rmtree(d)
+    if stale:
+        tqdm.write(f"{split}: removed {len(stale)} scenario folders not in it", file=sys.stderr)
     return {
         "split": split,
         "count": written,
@@ -145,6 +178,7 @@ def make_split(
         "skipped": skipped,
         "sumo_version": sumo_version(),
         "sim_seconds_per_run": seconds,
+        "run_settings": settings,
         "window": asdict(WindowConfig(warmup_s=warmup)),
     }
 

@@ -148,6 +148,47 @@ def test_split_resumes_without_simulating_again(tiny_sim, tmp_path, monkeypatch)
     assert len(av2.list_scenario_dirs(tmp_path / "test")) == n
 
 
+def test_a_rerun_with_other_settings_simulates_again_and_keeps_only_its_scenes(
+    tiny_sim, tmp_path, monkeypatch
+):
+    """A finished run is reused only under the settings it was simulated with, and the
+    split folder ends holding exactly the scenarios the manifest counts."""
+    import data_prep.simulate as job
+
+    res, _ = tiny_sim
+    calls = []
+
+    def fake_simulate(network, seed, work, seconds, window=None):
+        calls.append(seconds)
+        return res
+
+    monkeypatch.setattr(job, "simulate", fake_simulate)
+    monkeypatch.setitem(job.SPLIT_NETWORKS, "test", {"braunschweig": 1.0})
+    n = min(3, len(res.scenarios))
+    assert n >= 2, "the tiny simulation has too few scenarios for this test"
+    work = tmp_path / "work"
+    m = job.make_split("test", n, tmp_path, work, 33.0, 1, 0, None)
+    assert m["run_settings"]["sim_seconds"] == 33.0 and len(calls) == 1
+    # other run length: the marker's scenarios are not this run's
+    m = job.make_split("test", n, tmp_path, work, 40.0, 1, 0, None)
+    assert calls == [33.0, 40.0] and m["run_settings"]["sim_seconds"] == 40.0
+    # a smaller split reuses the run but leaves no folder beyond its count
+    m = job.make_split("test", n - 1, tmp_path, work, 40.0, 1, 0, None)
+    assert len(calls) == 2 and m["count"] == n - 1
+    assert len(av2.list_scenario_dirs(tmp_path / "test")) == n - 1
+    # so is the simulation code: another driver model simulates the run again
+    edited = tmp_path / "sim_code"
+    edited.mkdir()
+    for f in Path(job.sim_package.__file__).parent.glob("*.py"):
+        (edited / f.name).write_bytes(f.read_bytes())
+    (edited / "traffic.py").write_text((edited / "traffic.py").read_text() + "\n# edited\n")
+    before = job.run_settings(40.0, 120.0)
+    monkeypatch.setattr(job.sim_package, "__file__", str(edited / "__init__.py"))
+    assert job.run_settings(40.0, 120.0)["sim_code"] != before["sim_code"]
+    m = job.make_split("test", n - 1, tmp_path, work, 40.0, 1, 0, None)
+    assert len(calls) == 3 and m["count"] == n - 1
+
+
 def test_failed_run_is_skipped_and_listed(tmp_path, monkeypatch):
     import data_prep.simulate as job
 
