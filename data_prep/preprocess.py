@@ -92,6 +92,16 @@ def _remove_stale(out_dir: Path, names: list[str]) -> list[str]:
     return stale
 
 
+def input_key(path: Path) -> str:
+    """One scenario input as a shard's plan records it: its name and the size and
+    modification time of each of its files. An input rewritten under the same name (AV1
+    sequences are all ``1.csv``, ``2.csv``...; a simulated scene made again by another
+    driver model keeps its id) is not the input a shard was built from."""
+    files = sorted(f for f in path.iterdir() if f.is_file()) if path.is_dir() else [path]
+    stamps = [(f.name, f.stat()) for f in files]
+    return path.name + "|" + ",".join(f"{n}:{st.st_size}:{st.st_mtime_ns}" for n, st in stamps)
+
+
 def preprocess_split(
     split_dir: Path,
     out_dir: Path,
@@ -119,7 +129,7 @@ def preprocess_split(
             "build_id": bid,
             "shard_size": shard_size,
             "index": i,
-            "inputs": [Path(d).name for d in chunk],
+            "inputs": [input_key(Path(d)) for d in chunk],
         }
         for i, chunk in enumerate(chunks)
     ]

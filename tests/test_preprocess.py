@@ -71,6 +71,28 @@ def test_interrupted_run_resumes_and_only_redoes_missing_shards(split, tmp_path)
     assert "shard_00001.npz" in after
 
 
+def test_an_input_rewritten_under_its_name_rebuilds_its_shard_only(split, tmp_path):
+    """Shards prove their inputs by name, size and modification time: the same scenario
+    folder with other contents (a simulation made again, AV1's numbered CSVs of another
+    dataset) is not reused."""
+    out, logged = tmp_path / "p", []
+    prep.preprocess_split(split, out, CFG, shard_size=2, workers=1)
+    before = {p.name: p.stat().st_mtime_ns for p in out.glob("shard_*.npz")}
+    scen, lmap = av2.read_scenario_dir(split / "scene-2")
+    fewer = replace(scen, valid=scen.valid.copy())
+    others = [i for i in range(scen.num_tracks) if i not in (scen.focal_index, scen.av_index)]
+    fewer.valid[others[-4:]] = False  # four tracks gone
+    av2.write_scenario_dir(replace(fewer, scenario_id="scene-2"), lmap, split)
+    prep.preprocess_split(split, out, CFG, shard_size=2, workers=1, log=logged.append)
+    after = {p.name: p.stat().st_mtime_ns for p in out.glob("shard_*.npz")}
+    assert [n for n in before if before[n] != after[n]] == ["shard_00001.npz"]
+    assert any("shard_00001.npz: rebuilding, built with another inputs" in m for m in logged)
+    data = load_split(out, CFG.graph, CFG.graph_hash())
+    i = list(data["scenario_id"]).index("scene-2")
+    direct, _ = build_graph(*av2.read_scenario_dir(split / "scene-2"), CFG.graph)
+    np.testing.assert_array_equal(data["agent_mask"][i], direct["agent_mask"])
+
+
 def test_corrupt_input_is_skipped_and_listed(split, tmp_path):
     bad = next((split / "scene-2").glob("*.parquet"))
     bad.write_bytes(b"not a parquet file")
