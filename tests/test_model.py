@@ -474,6 +474,35 @@ def test_score_losses_reward_the_best_mode(kind):
         assert float(lg) == 0.0  # margin satisfied
 
 
+def test_a_device_without_agents_in_the_loss_does_not_dilute_the_global_loss():
+    """across_devices weighs each device's terms by its agents: a device whose scenes hold
+    no agent in the loss adds nothing (it used to count as one agent of zero loss)."""
+    from hgcrn_jax.config import TrainConfig
+    from hgcrn_jax.losses import across_devices, loss_fn
+
+    B, A, K, F = 1, 2, 6, 5
+    traj = jnp.stack([jnp.full((F, 2), float(k + 1)) for k in range(K)])[None, None]
+    traj = jnp.repeat(traj, A, axis=1)
+
+    def batch(mask):
+        return {
+            "target": jnp.zeros((B, A, F, 2)),
+            "target_valid": jnp.ones((B, A, F), bool),
+            "agent_mask": jnp.asarray([mask]),
+            "agent_valid": jnp.ones((B, 3, A), bool),
+            "agent_type": jnp.zeros((B, A), jnp.int8),
+        }
+
+    cfg = TrainConfig(lambda_road=0.0)
+    scores = jnp.zeros((B, A, K))
+    full, empty = (loss_fn(traj, scores, batch(m), cfg) for m in ([True, True], [False, False]))
+    assert float(empty[1]["agents"]) == 0.0 and float(full[1]["agents"]) == 2.0
+    parts = jax.tree.map(lambda a, b: jnp.stack([a, b]), full[1], empty[1])
+    total, out = across_devices(jnp.stack([full[0], empty[0]]), parts, cfg)
+    np.testing.assert_allclose(float(total), float(full[0]), rtol=1e-6)
+    assert float(out["agents"]) == 2.0
+
+
 def test_non_finite_loss_stops_with_the_step_and_no_checkpoint(tiny_processed, tmp_path):
     import json as _json
     import shutil as _shutil

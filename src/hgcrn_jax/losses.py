@@ -79,7 +79,9 @@ def loss_fn(
     l_score = (per * w).sum() / n
 
     total = cfg.lambda_goal * l_goal + cfg.lambda_reg * l_reg + cfg.lambda_score * l_score
-    parts = {"loss": total, "goal": l_goal, "reg": l_reg, "score": l_score, "agents": n}
+    # the count of agents in the loss, unclamped: a device whose scenes have none carries
+    # no weight in across_devices (its terms are 0 over the clamped n)
+    parts = {"loss": total, "goal": l_goal, "reg": l_reg, "score": l_score, "agents": w.sum()}
     if cfg.lambda_road:
         l_road, judged = road_loss_and_count(traj, batch, w, k_star, lane_radius, cfg.road_lanes)
         total = total + cfg.lambda_road * l_road
