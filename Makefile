@@ -12,6 +12,9 @@ FORMAT ?= av2
 PREP_ARGS ?=
 TRAIN_ARGS ?=
 export PYTHONUNBUFFERED := 1
+# XLA's host buffers on transparent huge pages (src/hgcrn_jax/hostenv.py): the same numbers,
+# a faster train step; glibc before 2.35 and other C libraries ignore it
+export GLIBC_TUNABLES ?= glibc.malloc.hugetlb=1
 
 .PHONY: install data preprocess train eval test lint bench bench-preprocess clean \
 	standard quality realism sweep
@@ -93,6 +96,7 @@ bench: bench-preprocess $(PROC)/tiny/test/manifest.json
 	$(BIN)/python -m experiments.bench_buckets --data $(PROC)/tiny/val
 	$(BIN)/python -m experiments.bench_batch1 --fit $(DATA)/train
 	$(BIN)/python -m experiments.bench_av1_map
+	$(BIN)/python -m experiments.bench_malloc --data $(DATA)/val
 
 clean:
 	rm -rf $(PROC) runs bench_results

@@ -439,4 +439,7 @@ def write_outputs(sweep: Sweep, results: dict[str, list[dict]], args, seeds, fin
 
 
 if __name__ == "__main__":
+    from hgcrn_jax.hostenv import use_hugepages
+
+    use_hugepages()  # XLA's buffers on huge pages: started again once with the tunable
     raise SystemExit(main())

@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import json
+import os
 
 import jax
 import numpy as np
@@ -21,6 +22,7 @@ def test_a_trained_run_records_the_versions_it_was_trained_with(trained_run):
     assert e["packages"]["numpy"] == np.__version__
     assert e["backend"] == jax.default_backend() and e["devices"]
     assert e["python"].count(".") == 2
+    assert e["glibc_tunables"] == os.environ.get("GLIBC_TUNABLES")  # the allocator's settings
 
 
 def test_each_invocation_adds_an_entry_and_a_broken_record_is_refused(tmp_path):

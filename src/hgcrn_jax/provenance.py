@@ -8,6 +8,7 @@ continued under other versions, and a table built from it should say so).
 from __future__ import annotations
 
 import json
+import os
 import platform
 import subprocess
 import time
@@ -84,6 +85,8 @@ def environment() -> dict[str, Any]:
         "devices": [d.device_kind for d in jax.local_devices()],
         "cpu": cpu_name(),
         "platform": platform.platform(),
+        # the allocator's settings (hostenv: huge pages move speed, not numbers)
+        "glibc_tunables": os.environ.get("GLIBC_TUNABLES"),
     }
 
 

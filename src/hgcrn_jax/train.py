@@ -70,4 +70,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
+    from hgcrn_jax.hostenv import use_hugepages
+
+    use_hugepages()  # XLA's buffers on huge pages: started again once with the tunable
     raise SystemExit(main())
