@@ -59,9 +59,11 @@ def worktree(rev: str) -> Iterator[tuple[Path, str]]:
 class Worker:
     """One side: a process with ``root``'s code, compiled and waiting for commands."""
 
-    def __init__(self, name: str, root: Path, setup: dict) -> None:
+    def __init__(self, name: str, root: Path, setup: dict, env: dict | None = None) -> None:
         self.name = name
-        env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(root / "src"), str(root)])}
+        paths = os.pathsep.join([str(root / "src"), str(root)])
+        env = {**(os.environ if env is None else env), "PYTHONPATH": paths}
+        self.last: dict = {}
         self.proc = subprocess.Popen(
             [sys.executable, str(WORKER), json.dumps({**setup, "root": str(root)})],
             stdin=subprocess.PIPE,
@@ -82,7 +84,8 @@ class Worker:
         """Median seconds of ``reps`` runs of ``cmd`` (train | infer)."""
         self.proc.stdin.write(json.dumps({"cmd": cmd, "reps": reps}) + "\n")
         self.proc.stdin.flush()
-        return float(np.median(self._read()["seconds"]))
+        self.last = self._read()
+        return float(np.median(self.last["seconds"]))
 
     def close(self) -> None:
         if self.proc.poll() is None:

@@ -3,8 +3,8 @@ checkout on ``PYTHONPATH``, it builds the graphs of the same raw scenes with tha
 checkout's code, compiles its train and batch-1 inference steps once, then answers
 commands on stdin with timings on stdout, one JSON line each:
 
-    {"cmd": "train", "reps": N}   -> {"seconds": [...]}   N train steps of one batch
-    {"cmd": "infer", "reps": N}   -> {"seconds": [...]}   N batch-1 forecasts
+    {"cmd": "train", "reps": N}   -> {"seconds": [...], "loss": x}   N train steps of one batch
+    {"cmd": "infer", "reps": N}   -> {"seconds": [...], "loss": null} N batch-1 forecasts
     {"cmd": "quit"}
 
 This file runs against other revisions too, so it uses only the long-standing public
@@ -68,16 +68,18 @@ def main() -> int:
         cmd = json.loads(line)
         if cmd["cmd"] == "quit":
             break
-        times = []
+        times, loss = [], None
         for _ in range(cmd["reps"]):
             t = time.perf_counter()
             if cmd["cmd"] == "train":
                 state, parts = trainer.train_step(state, batch)
                 jax.block_until_ready(parts)
+                loss = float(parts["loss"])
             else:
                 jax.block_until_ready(trainer.predict(state["params"], one))
             times.append(time.perf_counter() - t)
-        print(json.dumps({"seconds": times}), flush=True)
+        # the loss of the last train step: sides that ran the same steps compare it
+        print(json.dumps({"seconds": times, "loss": loss}), flush=True)
     return 0
 
 

@@ -1,0 +1,138 @@
+"""Train-step and batch-1 time with large buffers on huge pages (``hgcrn_jax.hostenv``)
+against without, same checkout, measured in one run:
+
+    python -m experiments.bench_malloc [--presets standard,av2] [--alternations 4]
+
+Two processes (``ab_worker.py``) differ only in ``GLIBC_TUNABLES``: they build the same
+scenes' graphs, compile once, then are timed in turns (A B, B A, ...), each turn the
+median of ``--reps`` train steps and of 5 x ``--reps`` batch-1 forecasts. Both take the
+same steps from the same initial state, so the loss after each turn must be the same bit
+for bit: the allocator moves no number. Writes ``<out>.md`` and ``<out>.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from contextlib import ExitStack
+from pathlib import Path
+
+import numpy as np
+
+from experiments.ab import ROOT, Worker, worktree
+from hgcrn_jax.fsutil import write_bytes_atomic, write_json_atomic
+from hgcrn_jax.hostenv import TUNABLE
+from hgcrn_jax.provenance import cpu_name
+
+
+def _without_tunable(env: dict[str, str]) -> dict[str, str]:
+    kept = [t for t in env.get("GLIBC_TUNABLES", "").split(":") if t and t != TUNABLE]
+    out = {k: v for k, v in env.items() if k != "GLIBC_TUNABLES"}
+    return {**out, "GLIBC_TUNABLES": ":".join(kept)} if kept else out
+
+
+def compare(
+    preset: str, data: Path, batch: int, alternations: int, reps: int, against: str | None = None
+) -> dict:
+    """Time the two sides in turns; with ``against``, the side without the tunable runs
+    that git revision's code (a temporary worktree), as it ran before this setting."""
+    setup = {"preset_name": preset, "sets": [], "data": str(data.resolve()), "batch": batch}
+    off = _without_tunable(dict(os.environ))
+    envs = {"4k": off, "huge": {**off, "GLIBC_TUNABLES": TUNABLE}}
+    with ExitStack() as stack:
+        roots = {"4k": ROOT, "huge": ROOT}
+        if against:
+            roots["4k"], sha = stack.enter_context(worktree(against))
+        out = _turns(preset, batch, setup, envs, roots, alternations, reps)
+    if against:
+        out["against"], out["same_loss_every_turn"] = sha, None  # other code: not comparable
+    return out
+
+
+def _turns(preset, batch, setup, envs, roots, alternations, reps) -> dict:
+    sides = {}
+    times = {m: {n: [] for n in envs} for m in ("train", "infer")}
+    same_loss = []
+    try:
+        for name, env in envs.items():
+            sides[name] = Worker(name, roots[name], setup, env)
+        for i in range(alternations):
+            losses = {}
+            for name in list(envs) if i % 2 == 0 else list(envs)[::-1]:
+                times["train"][name].append(sides[name].time("train", reps))
+                losses[name] = sides[name].last["loss"]
+                times["infer"][name].append(sides[name].time("infer", 5 * reps))
+            same_loss.append(losses["4k"] == losses["huge"])
+            print(
+                f"  {preset} turn {i}: "
+                + ", ".join(f"{m} {n} {t[n][-1]:.3f} s" for m, t in times.items() for n in envs),
+                file=sys.stderr,
+            )
+    finally:
+        for w in sides.values():
+            w.close()
+    out = {"preset": preset, "batch": batch, "same_loss_every_turn": all(same_loss), "modes": {}}
+    for mode, t in times.items():
+        r = np.array(t["huge"]) / np.array(t["4k"])
+        out["modes"][mode] = {
+            "4k s": t["4k"],
+            "huge s": t["huge"],
+            "ratio mean": float(r.mean()),
+            "ratio std": float(r.std(ddof=1)) if len(r) > 1 else 0.0,
+        }
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--data", type=Path, default=Path("data/sim/val"), help="raw AV2 scenes")
+    ap.add_argument("--presets", default="standard,av2")
+    ap.add_argument("--batch", type=int, default=32)
+    ap.add_argument("--alternations", type=int, default=4)
+    ap.add_argument("--reps", type=int, default=3)
+    ap.add_argument(
+        "--against", metavar="REV", help="the side without the tunable runs this revision"
+    )
+    ap.add_argument("--out", type=Path, default=Path("experiments/results/malloc"))
+    args = ap.parse_args(argv)
+    rows = [
+        compare(p, args.data, args.batch, args.alternations, args.reps, args.against)
+        for p in args.presets.split(",")
+    ]
+    lines = [
+        "# Huge pages for XLA's host buffers (`glibc.malloc.hugetlb=1`)",
+        "",
+        f"`python -m experiments.bench_malloc --presets {args.presets} --batch {args.batch} "
+        f"--alternations {args.alternations} --reps {args.reps}"
+        + (f" --against {args.against}" if args.against else "")
+        + f"` on {cpu_name()} "
+        f"({os.cpu_count()} cores), {args.batch} scenes of `{args.data}`. Ratio: time with "
+        "the tunable over time without, per turn (below 1: faster), mean ± std over turns."
+        + (
+            f" Without the tunable runs {args.against}'s code, with it this checkout's."
+            if args.against
+            else " Both sides run this checkout's code."
+        ),
+        "",
+        "| preset | train step without | with | ratio | batch-1 forecast without | with | ratio "
+        "| same loss every turn |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        t, i = r["modes"]["train"], r["modes"]["infer"]
+        lines.append(
+            f"| {r['preset']} | {np.median(t['4k s']):.2f} s | {np.median(t['huge s']):.2f} s "
+            f"| {t['ratio mean']:.2f} ± {t['ratio std']:.2f} "
+            f"| {1e3 * np.median(i['4k s']):.0f} ms | {1e3 * np.median(i['huge s']):.0f} ms "
+            f"| {i['ratio mean']:.2f} ± {i['ratio std']:.2f} | {r['same_loss_every_turn']} |"
+        )
+    text = "\n".join(lines) + "\n"
+    print(text)
+    write_json_atomic(args.out.with_suffix(".json"), {"cpu": cpu_name(), "rows": rows})
+    write_bytes_atomic(args.out.with_suffix(".md"), text.encode())
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
