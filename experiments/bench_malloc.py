@@ -107,7 +107,8 @@ def main(argv: list[str] | None = None) -> int:
         f"--alternations {args.alternations} --reps {args.reps}"
         + (f" --against {args.against}" if args.against else "")
         + f"` on {cpu_name()} "
-        f"({os.cpu_count()} cores), {args.batch} scenes of `{args.data}`. Ratio: time with "
+        f"({os.cpu_count()} cores), {args.batch} scene{'s' * (args.batch > 1)} of "
+        f"`{args.data}`. Ratio: time with "
         "the tunable over time without, per turn (below 1: faster), mean ± std over turns."
         + (
             f" Without the tunable runs {args.against}'s code, with it this checkout's."
