@@ -111,24 +111,45 @@ def compare(
         try:
             sides["this"] = Worker("this", ROOT, setup)
             sides["rev"] = Worker(rev, other, setup)
-            times = {m: {"this": [], "rev": []} for m in ("train", "infer")}
-            for i in range(alternations):
-                order = ("this", "rev") if i % 2 == 0 else ("rev", "this")
-                for name in order:
-                    times["train"][name].append(sides[name].time("train", reps))
-                    times["infer"][name].append(sides[name].time("infer", 5 * reps))
+            times, _ = take_turns(sides, alternations, reps)
         finally:
             for w in sides.values():
                 w.close()
     out = {"against": rev, "commit": sha, "preset": preset, "batch": batch, "modes": {}}
     for mode, t in times.items():
-        r = np.array(t["this"]) / np.array(t["rev"])
-        out["modes"][mode] = {
-            "this s": t["this"],
-            "rev s": t["rev"],
-            "ratio mean": float(r.mean()),
-            "ratio std": float(r.std(ddof=1)) if len(r) > 1 else 0.0,
-            "ratio min": float(r.min()),
-            "ratio max": float(r.max()),
-        }
+        out["modes"][mode] = ratio_summary(t, "this", "rev")
     return out
+
+
+def take_turns(
+    sides: dict[str, Worker], alternations: int, reps: int, log=None
+) -> tuple[dict[str, dict[str, list[float]]], list[dict[str, float]]]:
+    """Time the sides in turns, the order reversed every other turn (A B, B A, ...): each
+    turn the median of ``reps`` train steps and of 5 x ``reps`` batch-1 forecasts. Returns
+    times[mode][side] (one median per turn) and each turn's last train loss per side."""
+    names = list(sides)
+    times = {m: {n: [] for n in names} for m in ("train", "infer")}
+    losses = []
+    for i in range(alternations):
+        turn = {}
+        for name in names if i % 2 == 0 else names[::-1]:
+            times["train"][name].append(sides[name].time("train", reps))
+            turn[name] = sides[name].last["loss"]
+            times["infer"][name].append(sides[name].time("infer", 5 * reps))
+        losses.append(turn)
+        if log is not None:
+            log(i, times)
+    return times, losses
+
+
+def ratio_summary(times: dict[str, list[float]], num: str, den: str) -> dict:
+    """Both sides' per-turn times and the ratio num / den per turn: mean, sd, range."""
+    r = np.array(times[num]) / np.array(times[den])
+    return {
+        f"{num} s": times[num],
+        f"{den} s": times[den],
+        "ratio mean": float(r.mean()),
+        "ratio std": float(r.std(ddof=1)) if len(r) > 1 else 0.0,
+        "ratio min": float(r.min()),
+        "ratio max": float(r.max()),
+    }

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments.ab import ROOT, Worker, worktree
+from experiments.ab import ROOT, Worker, ratio_summary, take_turns, worktree
 from hgcrn_jax.fsutil import write_bytes_atomic, write_json_atomic
 from hgcrn_jax.hostenv import TUNABLE
 from hgcrn_jax.provenance import cpu_name
@@ -51,37 +51,24 @@ def compare(
 
 
 def _turns(preset, batch, setup, envs, roots, alternations, reps) -> dict:
+    def log(i, times):
+        cells = [f"{m} {n} {t[n][-1]:.3f} s" for m, t in times.items() for n in envs]
+        print(f"  {preset} turn {i}: " + ", ".join(cells), file=sys.stderr)
+
     sides = {}
-    times = {m: {n: [] for n in envs} for m in ("train", "infer")}
-    same_loss = []
     try:
         for name, env in envs.items():
             sides[name] = Worker(name, roots[name], setup, env)
-        for i in range(alternations):
-            losses = {}
-            for name in list(envs) if i % 2 == 0 else list(envs)[::-1]:
-                times["train"][name].append(sides[name].time("train", reps))
-                losses[name] = sides[name].last["loss"]
-                times["infer"][name].append(sides[name].time("infer", 5 * reps))
-            same_loss.append(losses["4k"] == losses["huge"])
-            print(
-                f"  {preset} turn {i}: "
-                + ", ".join(f"{m} {n} {t[n][-1]:.3f} s" for m, t in times.items() for n in envs),
-                file=sys.stderr,
-            )
+        times, losses = take_turns(sides, alternations, reps, log)
     finally:
         for w in sides.values():
             w.close()
-    out = {"preset": preset, "batch": batch, "same_loss_every_turn": all(same_loss), "modes": {}}
-    for mode, t in times.items():
-        r = np.array(t["huge"]) / np.array(t["4k"])
-        out["modes"][mode] = {
-            "4k s": t["4k"],
-            "huge s": t["huge"],
-            "ratio mean": float(r.mean()),
-            "ratio std": float(r.std(ddof=1)) if len(r) > 1 else 0.0,
-        }
-    return out
+    return {
+        "preset": preset,
+        "batch": batch,
+        "same_loss_every_turn": all(turn["4k"] == turn["huge"] for turn in losses),
+        "modes": {mode: ratio_summary(t, "huge", "4k") for mode, t in times.items()},
+    }
 
 
 def main(argv: list[str] | None = None) -> int:
