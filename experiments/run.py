@@ -7,9 +7,8 @@ paper-style table, a JSON and a bar plot.
 
 Each (variant, seed) is a run directory ``<runs>/<sweep>/<variant>-s<seed>`` with a
 ``sweep_result.json`` once it is trained and evaluated; rerunning the command skips
-those and resumes the interrupted ones, so a sweep can span
-several interrupted runs. Every finished
-result (its configuration and per-scene errors included) is also kept in
+those and resumes the interrupted ones, so a sweep can span several interrupted runs.
+Every finished result (its configuration and per-scene errors included) is also kept in
 ``<out>/<sweep>-runs.json``, which is committed with the table: a later checkout without
 the run directories rebuilds the table from it and trains only what is missing (delete
 it to train everything again). A kept result whose configuration is not the variant's
