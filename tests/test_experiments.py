@@ -208,6 +208,22 @@ def test_the_error_breakdown_reports_a_trained_run(trained_run, tiny_processed, 
     assert f"--checkpoint {trained_run}" in md and f"| {trained_run} | turns |" in md
 
 
+def test_the_temperature_fit_report_scores_both_fits(trained_run, tiny_processed, tmp_path):
+    from experiments.temperature_fit import main as fit_main
+
+    out = tmp_path / "t.md"
+    argv = ["--models", str(trained_run), "--data", str(tiny_processed), "--report", "val"]
+    assert fit_main([*argv, "--out", str(out)]) == 0
+    rows = [r for r in out.read_text().splitlines() if r.startswith(f"| {trained_run} |")]
+    assert [r.split(" | ")[1] for r in rows] == [
+        "plain softmax (training)",
+        "ranked (expected_error)",
+    ]
+    for r in rows:
+        temp, *metrics = (float(c) for c in r.strip(" |").split(" | ")[2:])
+        assert 0.02 <= temp <= 50.0 and len(metrics) == 4 and all(v >= 0 for v in metrics)
+
+
 def test_the_lane_candidate_ranks_of_hand_made_agents():
     """On the straight road: an agent that keeps its speed ends next to the lane node
     nearest its constant-velocity endpoint (rank 1); one that stops halfway needs more of

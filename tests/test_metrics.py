@@ -81,6 +81,39 @@ def test_fitted_temperature_sharpens_well_ranked_scores():
     assert brier(t) < 0.5 * brier(1.0)
 
 
+def test_the_temperature_fits_the_probabilities_of_the_ranking_it_is_asked_for():
+    """Under expected_error the top mode, and so the Brier term, depend on T: the fit on
+    the ranked probabilities beats the plain one on them, and loses to it on the plain."""
+    from hgcrn_jax.evaluation import fit_temperature, probabilities
+
+    S, A, K, F = 30, 1, 6, 60
+    rng = np.random.default_rng(1)
+    ends = np.array([0.0, 1.0, 2.0, 3.0, 4.0, 12.0])  # metres ahead; mode 5 an extreme one
+    ramp = np.linspace(0, 1, F)
+    forecasts = np.zeros((S, A, K, F, 2))
+    forecasts[..., 0] = ends[:, None] * ramp
+    forecasts += rng.normal(0, 0.01, forecasts.shape)
+    gt = np.zeros((S, A, F, 2))
+    gt[..., 0] = 2.0 * ramp  # the truth is the central mode 2; the extreme one scores highest
+    scores = np.array([0.6, 0.9, 1.0, 0.9, 0.6, 1.1]) + rng.normal(0, 0.05, (S, A, K))
+    data = {
+        "agent_mask": np.ones((S, A), bool),
+        "agent_valid": np.ones((S, 10, A), bool),
+        "target_valid": np.ones((S, A, F), bool),
+        "agent_scored": np.ones((S, A), bool),
+        "target": gt,
+    }
+    plain = fit_temperature(data, forecasts, scores)
+    ranked = fit_temperature(data, forecasts, scores, "expected_error")
+    assert plain != ranked
+
+    def brier(temp, how):
+        return np.mean((1 - probabilities(forecasts, scores, temp, how)[..., 2]) ** 2)
+
+    assert brier(ranked, "expected_error") < brier(plain, "expected_error")
+    assert brier(plain, "probability") < brier(ranked, "probability")
+
+
 def test_aggregates_match_the_official_vectors(metric_vectors_path):
     """summarize() over all cases equals the mean of the official per-agent values, its
     K = 1 columns score the most probable mode (first on ties), and the eligibility mask

@@ -97,20 +97,31 @@ def calibration_halves(n: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 def fit_temperature(
-    data: dict[str, np.ndarray], forecasts: np.ndarray, scores: np.ndarray
+    data: dict[str, np.ndarray],
+    forecasts: np.ndarray,
+    scores: np.ndarray,
+    top_mode: str = "probability",
 ) -> float:
     """The softmax temperature T minimising the Brier term (1 - p_{k*})^2 over eligible
-    agents (k* = the minimum-FDE mode): probabilities = softmax(scores / T). Ranking, and
-    so every metric but brier-minFDE, does not depend on T."""
+    agents (k* = the minimum-FDE mode), p = ``probabilities(forecasts, scores, T,
+    top_mode)``. Training fits it on the plain softmax (``top_mode="probability"``), on
+    which only brier-minFDE depends. Under ``expected_error`` the top mode depends on T
+    too; fitting on those ranked probabilities instead moved the held-out Brier term of
+    the standard recipe's seeds 0-1 by under 0.01 m and made test minFDE@1 worse
+    (``experiments/temperature_fit.py``), so training keeps the plain fit."""
     _, mask = eligible({k: v[: len(forecasts)] for k, v in data.items()})
     if not mask.any():
         return 1.0
     gt = data["target"][: len(forecasts)][mask]
-    fde = np.linalg.norm(forecasts[mask][:, :, -1] - gt[:, None, -1], axis=-1)
-    k = fde.argmin(-1)
+    traj = forecasts[mask]
+    fde = np.linalg.norm(traj[:, :, -1] - gt[:, None, -1], axis=-1)
+    k = fde.argmin(-1)[:, None]
     q = scores[mask]
     grid = np.exp(np.linspace(np.log(0.02), np.log(50.0), 161))
-    loss = [np.mean((1 - np.take_along_axis(softmax(q / t), k[:, None], -1)) ** 2) for t in grid]
+    loss = [
+        np.mean((1 - np.take_along_axis(probabilities(traj, q, t, top_mode), k, -1)) ** 2)
+        for t in grid
+    ]
     return float(grid[int(np.argmin(loss))])
 
 
