@@ -45,3 +45,12 @@ def exit_with_parent(parent: int) -> None:
     (A forkserver child's parent is the fork server, not the job, so the kernel's
     parent-death signal cannot be used; polling the job's pid can.)"""
     threading.Thread(target=_watch, args=(parent,), daemon=True).start()
+
+
+def worker_setup(parent: int, env: dict[str, str]) -> None:
+    """Pool initializer: ``env`` into this worker's environment, then ``exit_with_parent``.
+    A forkserver child inherits the environment of the fork server, which started with
+    the first pool of the process; what the parent sets in ``os.environ`` later (XLA
+    flags for one pool) reaches the workers only this way."""
+    os.environ.update(env)
+    exit_with_parent(parent)

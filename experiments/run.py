@@ -355,16 +355,15 @@ def main(argv: list[str] | None = None) -> int:
         write_outputs(sweep, results, args, seeds)
 
     if args.jobs > 1 and len(todo) > 1:
-        os.environ["XLA_FLAGS"] = (
-            os.environ.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false"
-        ).strip()
-        from data_prep.pool import exit_with_parent, worker_context
+        # one thread of Eigen per job: the jobs share the cores
+        flags = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false").strip()
+        from data_prep.pool import worker_context, worker_setup
 
         with ProcessPoolExecutor(
             args.jobs,
             mp_context=worker_context(),
-            initializer=exit_with_parent,
-            initargs=(os.getpid(),),
+            initializer=worker_setup,
+            initargs=(os.getpid(), {"XLA_FLAGS": flags}),
         ) as pool:
             for r in pool.map(run_one, todo):
                 finished(r)

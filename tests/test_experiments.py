@@ -56,7 +56,8 @@ def test_the_quality_tables_default_row_is_what_make_train_trains():
 def test_the_quick_modeling_sweep_writes_its_table(tiny_processed, tmp_path):
     out, runs = tmp_path / "results", tmp_path / "runs"
     argv = ["modeling", "--quick", "--seeds", "0", "--data", str(tiny_processed)]
-    assert run_main([*argv, "--runs", str(runs), "--out", str(out)]) == 0
+    # two variants at a time, in worker processes, as on the 2 cores a sweep runs on
+    assert run_main([*argv, "--runs", str(runs), "--out", str(out), "--jobs", "2"]) == 0
     md = (out / "modeling-quick.md").read_text()
     for name in ("HomoGCN-static", "HeteroGCN-static", "HomoGCN", "HeteroGCN"):
         assert f"| {name} | 1 |" in md

@@ -410,3 +410,20 @@ def test_a_raw_split_with_a_data_manifest_is_not_taken_for_a_preprocessed_one(tm
     assert is_preprocessed(tmp_path)
     (tmp_path / "manifest.json").write_text("{")  # ours, damaged: read and reported
     assert is_preprocessed(tmp_path)
+
+
+def test_pool_workers_get_the_environment_they_are_given():
+    """worker_setup puts its variables into each worker, though the fork server (started
+    by an earlier pool of this process) never saw them in the parent's environment."""
+    import os
+    from concurrent.futures import ProcessPoolExecutor
+
+    from data_prep.pool import exit_with_parent, worker_context, worker_setup
+
+    ctx, me, name = worker_context(), os.getpid(), "HGCRN_JAX_POOL_PROBE"
+    with ProcessPoolExecutor(1, mp_context=ctx, initializer=exit_with_parent, initargs=(me,)) as p:
+        assert p.submit(os.getenv, name).result() is None
+    env = {name: "given"}
+    with ProcessPoolExecutor(1, mp_context=ctx, initializer=worker_setup, initargs=(me, env)) as p:
+        assert p.submit(os.getenv, name).result() == "given"
+    assert name not in os.environ  # the parent's own environment is left as it was
