@@ -53,6 +53,18 @@ def test_constant_velocity_is_exact_on_a_straight_line():
     np.testing.assert_allclose(six["brier-minFDE@6"], (5 / 6) ** 2)  # six modes, p = 1/6
 
 
+def _all_eligible(gt: np.ndarray) -> dict[str, np.ndarray]:
+    """Split arrays in which every agent of ``gt`` (S, A, F, 2) is observed and scored."""
+    S, A, F = gt.shape[:3]
+    return {
+        "agent_mask": np.ones((S, A), bool),
+        "agent_valid": np.ones((S, 10, A), bool),
+        "target_valid": np.ones((S, A, F), bool),
+        "agent_scored": np.ones((S, A), bool),
+        "target": gt,
+    }
+
+
 def test_fitted_temperature_sharpens_well_ranked_scores():
     from hgcrn_jax.evaluation import fit_temperature, softmax
 
@@ -64,13 +76,7 @@ def test_fitted_temperature_sharpens_well_ranked_scores():
     k_star = offsets.argmin(-1)
     scores = rng.normal(0, 0.05, size=(S, A, K))
     np.put_along_axis(scores, k_star[..., None], 0.2, axis=-1)  # ranked right, small margin
-    data = {
-        "agent_mask": np.ones((S, A), bool),
-        "agent_valid": np.ones((S, 10, A), bool),
-        "target_valid": np.ones((S, A, F), bool),
-        "agent_scored": np.ones((S, A), bool),
-        "target": gt,
-    }
+    data = _all_eligible(gt)
     t = fit_temperature(data, forecasts, scores)
     assert t < 0.5
 
@@ -96,13 +102,7 @@ def test_the_temperature_fits_the_probabilities_of_the_ranking_it_is_asked_for()
     gt = np.zeros((S, A, F, 2))
     gt[..., 0] = 2.0 * ramp  # the truth is the central mode 2; the extreme one scores highest
     scores = np.array([0.6, 0.9, 1.0, 0.9, 0.6, 1.1]) + rng.normal(0, 0.05, (S, A, K))
-    data = {
-        "agent_mask": np.ones((S, A), bool),
-        "agent_valid": np.ones((S, 10, A), bool),
-        "target_valid": np.ones((S, A, F), bool),
-        "agent_scored": np.ones((S, A), bool),
-        "target": gt,
-    }
+    data = _all_eligible(gt)
     plain = fit_temperature(data, forecasts, scores)
     ranked = fit_temperature(data, forecasts, scores, "expected_error")
     assert plain != ranked
