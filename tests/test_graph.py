@@ -4,6 +4,7 @@ frame, padding, and the real sample."""
 from __future__ import annotations
 
 from dataclasses import replace
+from unittest import mock
 
 import numpy as np
 import pytest
@@ -16,7 +17,7 @@ from hgcrn_jax.config import preset
 from hgcrn_jax.graph.build import build_graph
 from hgcrn_jax.graph.edges import dfs_depth, mean_gap, nearest_lanes, snapshot_speed
 from hgcrn_jax.graph.frame import Frame
-from hgcrn_jax.graph.lanes import lane_nodes
+from hgcrn_jax.graph.lanes import _stays_outside, lane_nodes
 from hgcrn_jax.io import av2
 from hgcrn_jax.scenario import LaneMap
 
@@ -221,6 +222,44 @@ def test_random_scenes_respect_padding_masks_and_rules(scene):
     # masks agree with counts
     assert arr["e0_mask"].sum() == stats.e0
     assert arr["e1_mask"].sum() == stats.e1 and arr["e3_mask"].sum() == stats.e3
+
+
+@st.composite
+def lanes_around_a_circle(draw):
+    """Straight and bent lanes whose points lie outside, inside or across a circle of
+    radius 30 m, some passing between two far points right through it."""
+    rng = np.random.default_rng(draw(st.integers(0, 2**31 - 1)))
+    lanes = {}
+    for i in range(1, draw(st.integers(1, 10)) + 1):
+        a = rng.uniform(-120, 120, 2)
+        b = -a * rng.uniform(0.5, 1.5) + rng.normal(0, 30, 2)  # often across the circle
+        bend = int(rng.integers(0, 3))
+        pts = np.concatenate([[a], a + (b - a) * np.sort(rng.random(bend))[:, None], [b]])
+        lanes[i] = lane(i, pts + rng.normal(0, 1, pts.shape) * (np.arange(len(pts)) > 0)[:, None])
+    frame = Frame(rng.normal(0, 5, 2), float(rng.uniform(-np.pi, np.pi)))
+    return LaneMap(lanes), frame
+
+
+@settings(max_examples=60, deadline=None)
+@given(lanes_around_a_circle())
+def test_lanes_screened_out_at_once_are_those_the_lane_by_lane_check_drops(scene):
+    """``lanes._stays_outside`` skips the densified check of a segment whose every piece
+    stays outside the radius: the nodes must be exactly those of the densified check."""
+    lmap, frame = scene
+    fast = lane_nodes(lmap, frame, 30.0, 4.0)
+    with mock.patch("hgcrn_jax.graph.lanes._stays_outside", return_value=False):
+        slow = lane_nodes(lmap, frame, 30.0, 4.0)
+    for name in ("mid", "vec", "is_intersection", "lane_type", "segment", "suc", "left", "right"):
+        np.testing.assert_array_equal(getattr(fast, name), getattr(slow, name), err_msg=name)
+
+
+def test_a_lane_through_the_circle_between_two_far_points_is_not_screened_out():
+    through, beside = np.array([[-100.0, 5.0], [100.0, 5.0]]), np.array([[-100.0, 50], [100, 50]])
+    assert not _stays_outside(through, 30.0) and _stays_outside(beside, 30.0)
+    assert not _stays_outside(np.array([[-100.0, 30.0], [100.0, 30.0]]), 30.0)  # touches it
+    lmap = LaneMap({1: lane(1, through), 2: lane(2, beside)})
+    nodes = lane_nodes(lmap, Frame(np.zeros(2), 0.0), 30.0, 4.0)
+    assert nodes.num > 0 and set(nodes.segment.tolist()) == {0}  # only the first lane
 
 
 @pytest.mark.parametrize("name", ["tiny", "av2"])

@@ -63,6 +63,16 @@ def _resample(line: np.ndarray, spacing: float) -> np.ndarray:
     return resample_polyline(line, max(1, int(round(length / spacing))) + 1)
 
 
+def _stays_outside(line: np.ndarray, radius: float, margin: float = 1e-3) -> bool:
+    """Whether every piece of ``line`` (M, 2) stays farther than ``radius + margin`` from
+    the origin, so that no point on it (a resampled one included) is within ``radius``:
+    an exact test of a few array operations that spares densifying the line to find out."""
+    ab = line[1:] - line[:-1]
+    t = np.einsum("ij,ij->i", -line[:-1], ab) / np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-12)
+    near = line[:-1] + np.clip(t, 0.0, 1.0)[:, None] * ab  # each piece's point nearest the origin
+    return bool(np.einsum("ij,ij->i", near, near).min() > (radius + margin) ** 2)
+
+
 def lane_nodes(lmap: LaneMap, frame: Frame, radius: float, spacing: float) -> LaneNodes:
     """Lane nodes (pieces of centerline) whose midpoint lies within ``radius`` of the
     origin; the relations keep only edges between such nodes."""
@@ -72,7 +82,10 @@ def lane_nodes(lmap: LaneMap, frame: Frame, radius: float, spacing: float) -> La
     for sid, seg in lmap.lane_segments.items():
         c = frame.to_local(seg.centerline[:, :2])
         if np.min(np.einsum("ij,ij->i", c, c)) > radius * radius:
-            # a long lane can pass close between its points: check the densified line
+            # a long lane can pass close between its points: check the densified line,
+            # unless the line itself stays outside (then so do its densified points)
+            if _stays_outside(c, radius):
+                continue
             dense = _resample(c, 2.0)
             if np.min(np.einsum("ij,ij->i", dense, dense)) > radius * radius:
                 continue
