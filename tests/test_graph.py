@@ -242,7 +242,7 @@ def lanes_around_a_circle(draw):
 
 @settings(max_examples=60, deadline=None)
 @given(lanes_around_a_circle())
-def test_lanes_screened_out_at_once_are_those_the_lane_by_lane_check_drops(scene):
+def test_skipping_the_densified_check_of_far_lanes_keeps_the_same_lane_nodes(scene):
     """``lanes._stays_outside`` skips the densified check of a segment whose every piece
     stays outside the radius: the nodes must be exactly those of the densified check."""
     lmap, frame = scene
