@@ -23,7 +23,9 @@ Results: ``<out>/<sweep>.md`` and ``.json`` with minADE/minFDE/MR at K = 1 and 6
 brier-minFDE@6 as mean ± std over seeds, the parameter count, the training time and the
 off-road rate, per split; and a paired comparison with the sweep's reference variant on
 the same scenes (mean per-scene difference of focal minFDE@6 and brier-minFDE@6, and
-the p-value of a paired t-test over all scenes and seeds). The ensemble sweep also
+the p-value of a paired t-test over all scenes and seeds, and the difference seed by
+seed). ``--report`` rewrites the outputs from the finished runs alone, training
+nothing (after an interruption, or a change of the table). The ensemble sweep also
 evaluates the k-means self-ensemble of its members (endpoints and trajectories).
 """
 
@@ -220,6 +222,17 @@ def paired(a: list[dict], b: list[dict], split: str, metric: str) -> tuple[float
     return float(d.mean()), float(stats.ttest_1samp(d, 0.0).pvalue), len(d)
 
 
+def per_seed(a: list[dict], b: list[dict], split: str, metric: str) -> dict[int, float]:
+    """The paired mean difference a - b seed by seed (the seeds both have): whether a
+    pooled difference holds in every seed or comes from one."""
+    by_seed = {r["seed"]: r for r in b}
+    return {
+        r["seed"]: paired([r], [by_seed[r["seed"]]], split, metric)[0]
+        for r in a
+        if r["seed"] in by_seed
+    }
+
+
 def table(sweep: Sweep, results: dict[str, list[dict]], split: str) -> str:
     head = [
         "variant",
@@ -228,8 +241,8 @@ def table(sweep: Sweep, results: dict[str, list[dict]], split: str) -> str:
         "off-road end.",
         "params",
         "train min",
-        f"Δ minFDE@6 vs {sweep.reference} (p)",
-        "Δ brier (p)",
+        f"Δ minFDE@6 vs {sweep.reference} (p; by seed)",
+        "Δ brier (p; by seed)",
         "paper minFDE@6 / brier",
     ]
     lines = ["| " + " | ".join(head) + " |", "|---" * len(head) + "|"]
@@ -246,7 +259,8 @@ def table(sweep: Sweep, results: dict[str, list[dict]], split: str) -> str:
         for metric in ("minFDE@6", "brier-minFDE@6"):
             if ref and v.name != sweep.reference:
                 d, p, _ = paired(rs, ref, split, metric)
-                cells.append(f"{d:+.2f} ({p:.2g})")
+                seeds = " ".join(f"{x:+.2f}" for x in per_seed(rs, ref, split, metric).values())
+                cells.append(f"{d:+.2f} ({p:.2g}; {seeds})")
             else:
                 cells.append("—")
         cells.append(f"{v.paper[0]:.2f} / {v.paper[1]:.2f}" if v.paper else "")
@@ -310,6 +324,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     ap.add_argument("--jobs", type=int, default=1, help="variants trained at once (1)")
     ap.add_argument("--quick", action="store_true", help="the whole sweep at toy size")
+    ap.add_argument(
+        "--report", action="store_true", help="rewrite the outputs from finished runs only"
+    )
     ap.add_argument("--data", type=Path, default=Path("data/processed/tiny"))
     ap.add_argument("--runs", type=Path, default=Path("runs/sweeps"))
     ap.add_argument("--out", type=Path, default=Path("experiments/results"))
@@ -334,6 +351,22 @@ def main(argv: list[str] | None = None) -> int:
             todo.append(job)
         else:
             results[r["variant"]].append(r)
+    if args.report:  # the finished runs only: kept results and run folders with one
+        left = []
+        for job in todo:
+            if (
+                args.runs / _folder(sweep.name, args.quick) / _key(job[1], job[2]) / RESULT
+            ).is_file():
+                r = run_one(job)  # reads the result, trains nothing
+                results[r["variant"]].append(r)
+            else:
+                left.append(job)
+        if any(results.values()):
+            print("\n".join(write_outputs(sweep, results, args, seeds, final=not left)))
+        print(
+            f"{args.sweep}: {len(jobs) - len(left)} runs finished, {len(left)} not", file=sys.stderr
+        )
+        return 0
     if any(results.values()):
         write_outputs(sweep, results, args, seeds)
     # every graph setting's data is built here first: parallel jobs must not build the

@@ -9,7 +9,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from experiments.run import kept_result
+from experiments.run import kept_result, paired, per_seed
 from experiments.run import main as run_main
 from experiments.sweeps import SWEEPS
 
@@ -91,6 +91,31 @@ def test_the_quick_modeling_sweep_writes_its_table(tiny_processed, tmp_path):
     assert kept_result(store, job) is None
     del store["HomoGCN-s0"]["config"]
     assert kept_result(store, job) is None
+    # --report rewrites the outputs from finished runs alone, training nothing: a result
+    # missing from the store comes from its run folder, or is left out without one
+    kept = json.loads((out / "modeling-quick-runs.json").read_text())
+    del kept["HeteroGCN-s0"]
+    (out / "modeling-quick-runs.json").write_text(json.dumps(kept))
+    assert run_main([*argv, "--runs", str(elsewhere), "--out", str(out), "--report"]) == 0
+    short = (out / "modeling-quick.md").read_text()
+    assert "| HomoGCN | 1 |" in short and "| HeteroGCN | 1 |" not in short
+    assert not elsewhere.exists()
+    assert run_main([*argv, "--runs", str(runs), "--out", str(out), "--report"]) == 0
+    assert (out / "modeling-quick.md").read_text() == md
+    assert stamps == {p: p.stat().st_mtime_ns for p in runs.rglob("sweep_result.json")}
+
+
+def test_paired_differences_pool_the_seeds_and_per_seed_keeps_them_apart():
+    def run(seed, errors, ids=("a", "b", "c")):
+        return {"seed": seed, "val": {"scenes": {"ids": list(ids), "minFDE@6": list(errors)}}}
+
+    ref = [run(0, [1.0, 2.0, 3.0]), run(1, [2.0, 2.0, 2.0]), run(2, [5.0, 5.0, 5.0])]
+    # seed 0 better by 0.5 on every scene, seed 1 worse by 1.0, seed 2 absent; scene "d"
+    # of seed 1 has no partner in the reference and is left out
+    var = [run(0, [0.5, 1.5, 2.5]), run(1, [3.0, 3.0, 3.0, 9.0], ("a", "b", "c", "d"))]
+    d, p, n = paired(var, ref, "val", "minFDE@6")
+    assert n == 6 and d == pytest.approx(0.25) and 0 < p < 1
+    assert per_seed(var, ref, "val", "minFDE@6") == pytest.approx({0: -0.5, 1: 1.0})
 
 
 def test_the_e1_depth_report_reads_a_real_scene(av2_sample_dir, tmp_path):
