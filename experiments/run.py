@@ -200,23 +200,29 @@ def _fmt(v: list[float]) -> str:
     return f"{a.mean():.2f} ± {sd:.2f}"
 
 
+def _differences(a: dict, b: dict, split: str, metric: str) -> list[float]:
+    """Per-scene a - b of two runs (of one seed), over the scenes both have."""
+    x, y = a[split]["scenes"], b[split]["scenes"]
+    pos = {s: i for i, s in enumerate(y["ids"])}
+    return [x[metric][i] - y[metric][pos[s]] for i, s in enumerate(x["ids"]) if s in pos]
+
+
 def paired(a: list[dict], b: list[dict], split: str, metric: str) -> tuple[float, float, int]:
     """Mean per-scene difference a - b (over the scenes both have, in the runs of the
     seeds both have) and a paired t-test p-value. Scenes of different seeds are pooled as
     if independent, so the p-value is optimistic where seeds vary much."""
     from scipy import stats
 
-    diffs = []
     by_seed = {r["seed"]: r for r in b}
-    for r in a:
-        if r["seed"] not in by_seed:  # only runs of the same seed are a pair
-            continue
-        x, y = r[split]["scenes"], by_seed[r["seed"]][split]["scenes"]
-        pos = {s: i for i, s in enumerate(y["ids"])}
-        for i, s in enumerate(x["ids"]):
-            if s in pos:
-                diffs.append(x[metric][i] - y[metric][pos[s]])
-    d = np.asarray(diffs)
+    # only runs of the same seed are a pair
+    d = np.asarray(
+        [
+            x
+            for r in a
+            if r["seed"] in by_seed
+            for x in _differences(r, by_seed[r["seed"]], split, metric)
+        ]
+    )
     if len(d) < 2 or np.allclose(d, 0):
         return float(d.mean()) if len(d) else 0.0, 1.0, len(d)
     return float(d.mean()), float(stats.ttest_1samp(d, 0.0).pvalue), len(d)
@@ -227,7 +233,7 @@ def per_seed(a: list[dict], b: list[dict], split: str, metric: str) -> dict[int,
     pooled difference holds in every seed or comes from one."""
     by_seed = {r["seed"]: r for r in b}
     return {
-        r["seed"]: paired([r], [by_seed[r["seed"]]], split, metric)[0]
+        r["seed"]: float(np.mean(_differences(r, by_seed[r["seed"]], split, metric) or [0.0]))
         for r in a
         if r["seed"] in by_seed
     }
@@ -342,29 +348,30 @@ def main(argv: list[str] | None = None) -> int:
     store_file = args.out / f"{sweep.name}{suffix}-runs.json"
     store = json.loads(store_file.read_text()) if store_file.is_file() else {}
     results: dict[str, list[dict]] = {v.name: [] for v in sweep.variants}
-    todo = []
+    todo, read = [], 0
     for job in jobs:
         run = args.runs / _folder(sweep.name, args.quick) / _key(job[1], job[2])
-        fresh = sweep.name == "ensemble" or (run / RESULT).is_file()
-        r = None if fresh else kept_result(store, job)
+        if (run / RESULT).is_file():
+            r = run_one(job)  # reads the finished run's result, trains nothing
+            store[_key(r["variant"], r["seed"])] = r
+            read += 1
+        elif sweep.name != "ensemble":  # the ensemble needs its members' run folders
+            r = kept_result(store, job)
+        else:
+            r = None
         if r is None:
             todo.append(job)
         else:
             results[r["variant"]].append(r)
-    if args.report:  # the finished runs only: kept results and run folders with one
-        left = []
-        for job in todo:
-            if (
-                args.runs / _folder(sweep.name, args.quick) / _key(job[1], job[2]) / RESULT
-            ).is_file():
-                r = run_one(job)  # reads the result, trains nothing
-                results[r["variant"]].append(r)
-            else:
-                left.append(job)
+    if read:  # kept with the others, as a run finished now would be
+        from hgcrn_jax.fsutil import write_json_atomic
+
+        write_json_atomic(store_file, store)
+    if args.report:  # the finished runs only
         if any(results.values()):
-            print("\n".join(write_outputs(sweep, results, args, seeds, final=not left)))
+            print("\n".join(write_outputs(sweep, results, args, seeds, final=not todo)))
         print(
-            f"{args.sweep}: {len(jobs) - len(left)} runs finished, {len(left)} not", file=sys.stderr
+            f"{args.sweep}: {len(jobs) - len(todo)} runs finished, {len(todo)} not", file=sys.stderr
         )
         return 0
     if any(results.values()):
