@@ -58,12 +58,18 @@ def run_settings(seconds: float, warmup: float) -> dict:
     }
 
 
-def _run_job(args: tuple[str, int, str, float, float]) -> RunResult | tuple[str, int, str]:
-    network, seed, work, seconds, warmup = args
+def _run_job(args: tuple[str, int, str, str, int, float, float]) -> dict | tuple[str, int, str]:
+    """One run in a worker: simulate it, then validate and write at most ``limit`` of its
+    scenarios into ``split_dir`` there, beside the other worker's run. The parent gets
+    back only their ids and sources, not the scenarios (hundreds of MB pickled), and
+    never writes while the workers wait. A failed simulation is reported and skipped; a
+    failed write (a full disk) stops the job as it would in the parent."""
+    network, seed, work, split_dir, limit, seconds, warmup = args
     try:
-        return simulate(network, seed, Path(work), seconds, window=WindowConfig(warmup_s=warmup))
+        res = simulate(network, seed, Path(work), seconds, window=WindowConfig(warmup_s=warmup))
     except Exception as err:  # noqa: BLE001 - a failed run is reported and skipped
         return (network, seed, f"{type(err).__name__}: {err}")
+    return _write_run(res, Path(split_dir), limit)
 
 
 def make_split(
@@ -119,6 +125,11 @@ def make_split(
         if not batch:
             break
         done, todo = {}, []
+        # what each run of the batch may give at most: its network's need and the split's
+        # before the batch (the parent takes a prefix of it below, so the same scenarios)
+        limits = {
+            (net, s): max(0, min(caps[net] - per_net[net], count - written)) for net, s in batch
+        }
         for net, s in batch:
             marker = runs_dir / f"{net}-{s}.json"
             if marker.exists():
@@ -128,7 +139,9 @@ def make_split(
                 ):
                     done[(net, s)] = rec
                     continue
-            todo.append((net, s, str(work / split), seconds, warmup))
+            todo.append(
+                (net, s, str(work / split), str(split_dir), limits[(net, s)], seconds, warmup)
+            )
         results = pool.map(_run_job, todo) if pool else map(_run_job, todo)
         fresh = {(job[0], job[1]): r for job, r in zip(todo, results)}
         for net, s in batch:
@@ -141,8 +154,21 @@ def make_split(
                     tqdm.write(f"skipped run {net} seed {s}: {res[2]}", file=sys.stderr)
                     failures += 1
                     continue
-                cap = min(caps[net] - per_net[net], count - written)
-                rec = {**_write_run(res, split_dir, cap, skipped), "settings": settings}
+                cap = max(0, min(caps[net] - per_net[net], count - written))
+                for sid in res["scenario_ids"][cap:]:  # an earlier run of the batch took them
+                    shutil.rmtree(split_dir / sid)
+                # the scenarios it skipped on the way to its first ``cap``
+                skipped.extend(
+                    {k: v for k, v in sk.items() if k != "written_before"}
+                    for sk in res["skipped"]
+                    if sk["written_before"] < cap
+                )
+                rec = {
+                    "scenario_ids": res["scenario_ids"][:cap],
+                    "sources": res["sources"][:cap],
+                    "stats": res["stats"],
+                    "settings": settings,
+                }
                 write_json_atomic(runs_dir / f"{net}-{s}.json", rec)
                 # a run that yields nothing (too little traffic) counts towards giving up
                 failures = 0 if rec["scenario_ids"] or cap <= 0 else failures + 1
@@ -204,8 +230,11 @@ def asdict_net(name: str) -> dict:
     }
 
 
-def _write_run(res: RunResult, split_dir: Path, cap: int, skipped: list[dict]) -> dict:
-    ids, sources = [], []
+def _write_run(res: RunResult, split_dir: Path, cap: int) -> dict:
+    """Validate and write ``res``'s scenarios in order until ``cap`` are written; an
+    invalid one is skipped with its reason (and how many were written before it) and
+    does not count."""
+    ids, sources, skipped = [], [], []
     for sim in res.scenarios:
         if len(ids) >= cap:
             break
@@ -214,12 +243,12 @@ def _write_run(res: RunResult, split_dir: Path, cap: int, skipped: list[dict]) -
             sim.scenario.validate(sid)
             sim.lane_map.validate(sid)
         except InputError as err:
-            skipped.append({"scenario": sid, "reason": str(err)})
+            skipped.append({"scenario": sid, "reason": str(err), "written_before": len(ids)})
             continue
         write_scenario_dir(sim.scenario, sim.lane_map, split_dir)
         ids.append(sid)
         sources.append({"scenario_id": sid, **sim.source})
-    return {"scenario_ids": ids, "sources": sources, "stats": res.stats}
+    return {"scenario_ids": ids, "sources": sources, "stats": res.stats, "skipped": skipped}
 
 
 def main(argv: list[str] | None = None) -> int:

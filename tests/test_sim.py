@@ -189,6 +189,54 @@ def test_a_rerun_with_other_settings_simulates_again_and_keeps_only_its_scenes(
     assert len(calls) == 3 and m["count"] == n - 1
 
 
+def test_runs_of_one_batch_write_in_the_workers_and_the_split_takes_a_prefix(
+    tiny_sim, tmp_path, monkeypatch
+):
+    """Two runs of one network share a batch, each writing up to the need before it: the
+    second's scenarios beyond the split's count are removed, its invalid scenario is not
+    listed (the split never reached it), the first's is; a rerun simulates nothing."""
+    import dataclasses
+
+    import data_prep.simulate as job
+    from hgcrn_jax.sim.run import RunResult
+
+    res, _ = tiny_sim
+    base = job.SPLIT_SEED_BASE["test"]
+
+    def scenes(seed: int, invalid_first: bool, n: int) -> list:
+        out = []
+        for i in range(n):
+            sim = res.scenarios[i % len(res.scenarios)]
+            sid = f"fake-{seed}-{i}"
+            scen = dataclasses.replace(sim.scenario, scenario_id=sid)
+            if invalid_first and i == 0:
+                scen = dataclasses.replace(scen, focal_index=len(scen.track_ids) + 5)
+            out.append(dataclasses.replace(sim, scenario=scen))
+        return out
+
+    plan = {base: (False, 1), base + 1: (True, 4), base + 2: (True, 3)}
+    calls = []
+
+    def fake_simulate(network, seed, work, seconds, window=None):
+        calls.append(seed)
+        return RunResult(network, seed, scenes(seed, *plan[seed]), {"agents": 1})
+
+    monkeypatch.setattr(job, "simulate", fake_simulate)
+    monkeypatch.setitem(job.SPLIT_NETWORKS, "test", {"braunschweig": 1.0})
+    m = job.make_split("test", 3, tmp_path, tmp_path / "work", 33.0, 2, 0, None)
+    assert calls == [base, base + 1, base + 2], "the second batch holds two runs"
+    dirs = sorted(d.name for d in av2.list_scenario_dirs(tmp_path / "test"))
+    assert dirs == [f"fake-{base}-0", f"fake-{base + 1}-1", f"fake-{base + 1}-2"]
+    assert m["count"] == 3 and [r["scenarios"] for r in m["runs"]] == [1, 2, 0]
+    assert (
+        m["skipped"] == [{"scenario": f"fake-{base + 1}-0", "reason": m["skipped"][0]["reason"]}]
+        and "focal index" in m["skipped"][0]["reason"]
+    )
+    again = job.make_split("test", 3, tmp_path, tmp_path / "work", 33.0, 2, 0, None)
+    assert len(calls) == 3 and again["count"] == 3
+    assert sorted(d.name for d in av2.list_scenario_dirs(tmp_path / "test")) == dirs
+
+
 def test_failed_run_is_skipped_and_listed(tmp_path, monkeypatch):
     import data_prep.simulate as job
 
