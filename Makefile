@@ -75,8 +75,12 @@ SWEEP ?= modeling
 sweep: $(PROC)/tiny/test/manifest.json | $(STAMP)
 	$(BIN)/python -m experiments.run $(SWEEP) $(SWEEP_ARGS)
 
+# the suite in TEST_WORKERS processes (pytest-xdist): most tests wait on one core
+# (compiling, SUMO, Python), so two of them at a time fill two cores; a worker that runs
+# out of tests takes queued ones from the other
+TEST_WORKERS ?= 2
 test: $(STAMP)
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist worksteal
 
 lint: $(STAMP)
 	$(BIN)/ruff check src data_prep experiments tests
