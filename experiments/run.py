@@ -179,19 +179,43 @@ def run_one(job: tuple) -> dict:
 def kept_result(store: dict, job: tuple) -> dict | None:
     """The result ``store`` keeps for ``job``, if it was trained with the configuration
     the variant builds now (else None: it is trained again)."""
+    _, vname, seed, _, _, _ = job
+    r = store.get(_key(vname, seed))
+    return r if r is not None and _same_config(r, job) else None
+
+
+def reused_result(out: Path, job: tuple) -> dict | None:
+    """A finished run of another sweep with exactly the configuration ``job`` builds (the
+    components sweep's GCM-2 is the modeling sweep's HeteroGCN: the default recipe), from
+    that sweep's kept results in ``out``; renamed to this variant, with ``reused_from``
+    naming it. Training it again would give the same parameters (training is
+    deterministic), at 20 minutes a run."""
+    sweep_name, vname, seed, quick, _, _ = job
+    if sweep_name == "ensemble":  # its members' run folders are read again
+        return None
+    suffix = "-quick" if quick else ""
+    for other in sorted(SWEEPS):
+        store_file = out / f"{other}{suffix}-runs.json"
+        if other in (sweep_name, "ensemble") or not store_file.is_file():
+            continue
+        store = json.loads(store_file.read_text())
+        for v in SWEEPS[other].variants:
+            r = kept_result(store, (other, v.name, seed, quick, None, None))
+            if r is not None and _same_config(r, job):
+                return {**r, "variant": vname, "reused_from": f"{other}/{_key(v.name, seed)}"}
+    return None
+
+
+def _same_config(r: dict, job: tuple) -> bool:
     from hgcrn_jax.config import Config
 
     sweep_name, vname, seed, quick, _, _ = job
-    r = store.get(_key(vname, seed))
-    if r is None or "config" not in r:
-        return None
     try:
-        same = Config.from_dict(r["config"]) == variant_config(
+        return Config.from_dict(r["config"]) == variant_config(
             _variant(sweep_name, vname), seed, quick
         )
     except (KeyError, TypeError, ValueError):  # a configuration of an older version
-        same = False
-    return r if same else None
+        return False
 
 
 def _fmt(v: list[float]) -> str:
@@ -356,7 +380,10 @@ def main(argv: list[str] | None = None) -> int:
             store[_key(r["variant"], r["seed"])] = r
             read += 1
         elif sweep.name != "ensemble":  # the ensemble needs its members' run folders
-            r = kept_result(store, job)
+            r = kept_result(store, job) or reused_result(args.out, job)
+            if r is not None and r.get("reused_from") and _key(job[1], job[2]) not in store:
+                store[_key(job[1], job[2])] = r
+                read += 1
         else:
             r = None
         if r is None:
@@ -428,6 +455,19 @@ def write_outputs(sweep: Sweep, results: dict[str, list[dict]], args, seeds, fin
     present = splits(args.data)
     for split in present:
         md += [f"### focal agents, {split} split", "", table(sweep, results, split), ""]
+    reused = [
+        f"{r['variant']} seed {r['seed']}: {r['reused_from']}"
+        for rs in results.values()
+        for r in rs
+        if r.get("reused_from")
+    ]
+    if reused:
+        md += [
+            "Runs of another sweep with the same configuration, not trained again: "
+            + "; ".join(reused)
+            + ".",
+            "",
+        ]
     summary: dict = {
         "sweep": sweep.name,
         "quick": args.quick,

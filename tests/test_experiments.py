@@ -103,6 +103,17 @@ def test_the_quick_modeling_sweep_writes_its_table(tiny_processed, tmp_path):
     assert run_main([*argv, "--runs", str(runs), "--out", str(out), "--report"]) == 0
     assert (out / "modeling-quick.md").read_text() == md
     assert stamps == {p: p.stat().st_mtime_ns for p in runs.rglob("sweep_result.json")}
+    # the components sweep's GCM-2 is HeteroGCN's configuration: its run is reused, named
+    # as such, and no other variant takes it
+    comp = ["components", "--quick", "--seeds", "0", "--data", str(tiny_processed)]
+    assert run_main([*comp, "--runs", str(runs), "--out", str(out), "--report"]) == 0
+    cmd = (out / "components-quick.md").read_text()
+    assert "| GCM-2 | 1 |" in cmd and "| GCM-3 | 1 |" not in cmd
+    assert "GCM-2 seed 0: modeling/HeteroGCN-s0" in cmd
+    kept = json.loads((out / "components-quick-runs.json").read_text())
+    assert list(kept) == ["GCM-2-s0"] and kept["GCM-2-s0"]["variant"] == "GCM-2"
+    assert kept["GCM-2-s0"]["val"] == store["HeteroGCN-s0"]["val"]
+    assert not (runs / "components-quick").exists()
 
 
 def test_paired_differences_pool_the_seeds_and_per_seed_keeps_them_apart():
