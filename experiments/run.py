@@ -188,8 +188,8 @@ def reused_result(out: Path, job: tuple) -> dict | None:
     """A finished run of another sweep with exactly the configuration ``job`` builds (the
     components sweep's GCM-2 is the modeling sweep's HeteroGCN: the default recipe), from
     that sweep's kept results in ``out``; renamed to this variant, with ``reused_from``
-    naming it. Training it again would give the same parameters (training is
-    deterministic), at 20 minutes a run."""
+    naming it: training it again would repeat the same recipe. As with this sweep's own
+    kept runs, the configuration is compared, not the data folder."""
     sweep_name, vname, seed, quick, _, _ = job
     if sweep_name == "ensemble":  # its members' run folders are read again
         return None
@@ -380,9 +380,9 @@ def main(argv: list[str] | None = None) -> int:
             store[_key(r["variant"], r["seed"])] = r
             read += 1
         elif sweep.name != "ensemble":  # the ensemble needs its members' run folders
-            r = kept_result(store, job) or reused_result(args.out, job)
-            if r is not None and r.get("reused_from") and _key(job[1], job[2]) not in store:
-                store[_key(job[1], job[2])] = r
+            r = kept_result(store, job)
+            if r is None and (r := reused_result(args.out, job)) is not None:
+                store[_key(job[1], job[2])] = r  # kept as this sweep's, naming its origin
                 read += 1
         else:
             r = None
