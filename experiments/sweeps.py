@@ -62,7 +62,20 @@ COMPONENTS = Sweep(
     "components",
     "Table IV: motion encoding, GCM depth and recurrence",
     (
-        Variant("motion only", ("model.num_gcm_layers=0",), "motion encoder, no GCM", (3.03, 3.67)),
+        # the paper's first row sees no map at all; the default decoder would still read the
+        # map encoder's lane nodes (its goal pointer), so this row takes the decoder without
+        # it, and the next keeps it to show what the map gives through the decoder alone
+        Variant(
+            "motion only",
+            ("model.num_gcm_layers=0", "model.decoder=anchored"),
+            "motion encoder, no GCM, no map",
+            (3.03, 3.67),
+        ),
+        Variant(
+            "motion only, lane goals",
+            ("model.num_gcm_layers=0",),
+            "motion encoder, no GCM; the decoder's goal pointer reads the lane nodes",
+        ),
         Variant(
             "GCM-1, no motion",
             ("model.motion_encoder=none", "model.num_gcm_layers=1"),

@@ -604,6 +604,27 @@ def test_the_static_variant_ignores_earlier_topologies_and_runs_p_passes(trainer
     assert not np.allclose(np.asarray(traj), np.asarray(traj3))
 
 
+def test_motion_only_sees_no_map_and_its_lane_goals_variant_does(trainer_and_data):
+    """Table IV's first row (no GCM, the decoder without the lane pointer) forecasts the
+    same whatever the lanes are; with the default decoder the lanes still reach it."""
+    from hgcrn_jax import schema
+    from hgcrn_jax.model.hgcrn import HGCRN
+
+    _, data, budgets = trainer_and_data
+    batch = schema.model_inputs(_batch(data, budgets))
+    other = {k: np.array(v) for k, v in batch.items()}
+    other["lane_feat"] = other["lane_feat"][:, ::-1] + 1.0  # other lanes, elsewhere
+    other["lane_coord"] = other["lane_coord"][:, ::-1] + 5.0
+    outputs = {}
+    for decoder in ("anchored", "lanes"):
+        cfg = override(SMALL, ["model.num_gcm_layers=0", f"model.decoder={decoder}"])
+        model = HGCRN(cfg.model, cfg.graph)
+        params = model.init(jax.random.key(0), batch)
+        outputs[decoder] = [np.asarray(model.apply(params, b)[0]) for b in (batch, other)]
+    np.testing.assert_array_equal(*outputs["anchored"])
+    assert not np.allclose(*outputs["lanes"])
+
+
 # --------------------------------------------------------- causality and masked recurrence
 
 
