@@ -184,25 +184,28 @@ def kept_result(store: dict, job: tuple) -> dict | None:
     return r if r is not None and _same_config(r, job) else None
 
 
-def reused_result(out: Path, job: tuple) -> dict | None:
-    """A finished run of another sweep with exactly the configuration ``job`` builds (the
-    components sweep's GCM-2 is the modeling sweep's HeteroGCN: the default recipe), from
-    that sweep's kept results in ``out``; renamed to this variant, with ``reused_from``
-    naming it: training it again would repeat the same recipe. As with this sweep's own
-    kept runs, the configuration is compared, not the data folder."""
-    sweep_name, vname, seed, quick, _, _ = job
-    if sweep_name == "ensemble":  # its members' run folders are read again
-        return None
+def other_stores(out: Path, sweep_name: str, quick: bool) -> dict[str, dict]:
+    """The kept results of every other sweep in ``out`` (not the ensemble's, whose
+    members' run folders are read again), by sweep name; read once per invocation."""
     suffix = "-quick" if quick else ""
-    for other in sorted(SWEEPS):
-        store_file = out / f"{other}{suffix}-runs.json"
-        if other in (sweep_name, "ensemble") or not store_file.is_file():
-            continue
-        store = json.loads(store_file.read_text())
-        for v in SWEEPS[other].variants:
-            r = kept_result(store, (other, v.name, seed, quick, None, None))
-            if r is not None and _same_config(r, job):
-                return {**r, "variant": vname, "reused_from": f"{other}/{_key(v.name, seed)}"}
+    files = {n: out / f"{n}{suffix}-runs.json" for n in sorted(SWEEPS)}
+    return {
+        n: json.loads(f.read_text())
+        for n, f in files.items()
+        if n not in (sweep_name, "ensemble") and f.is_file()
+    }
+
+
+def reused_result(others: dict[str, dict], job: tuple) -> dict | None:
+    """A finished run of another sweep (``other_stores``) with exactly the configuration
+    ``job`` builds (the components sweep's GCM-2 is the modeling sweep's HeteroGCN: the
+    default recipe), renamed to this variant, with ``reused_from`` naming it: training it
+    again would repeat the same recipe. As with this sweep's own kept runs, the
+    configuration is compared, not the data folder."""
+    for other, store in others.items():
+        for key, r in store.items():
+            if r.get("seed") == job[2] and _same_config(r, job):
+                return {**r, "variant": job[1], "reused_from": f"{other}/{key}"}
     return None
 
 
@@ -373,6 +376,7 @@ def main(argv: list[str] | None = None) -> int:
     store = json.loads(store_file.read_text()) if store_file.is_file() else {}
     results: dict[str, list[dict]] = {v.name: [] for v in sweep.variants}
     todo, read = [], 0
+    others = other_stores(args.out, sweep.name, args.quick) if sweep.name != "ensemble" else {}
     for job in jobs:
         run = args.runs / _folder(sweep.name, args.quick) / _key(job[1], job[2])
         if (run / RESULT).is_file():
@@ -381,7 +385,7 @@ def main(argv: list[str] | None = None) -> int:
             read += 1
         elif sweep.name != "ensemble":  # the ensemble needs its members' run folders
             r = kept_result(store, job)
-            if r is None and (r := reused_result(args.out, job)) is not None:
+            if r is None and (r := reused_result(others, job)) is not None:
                 store[_key(job[1], job[2])] = r  # kept as this sweep's, naming its origin
                 read += 1
         else:
