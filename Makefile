@@ -101,6 +101,7 @@ bench: bench-preprocess $(PROC)/tiny/test/manifest.json
 	$(BIN)/python -m experiments.bench_batch1 --fit $(DATA)/train
 	$(BIN)/python -m experiments.bench_av1_map
 	$(BIN)/python -m experiments.bench_malloc --data $(DATA)/val
+	$(BIN)/python -m experiments.bench_xla_flags --data $(DATA)/val --presets standard
 
 clean:
 	rm -rf $(PROC) runs bench_results

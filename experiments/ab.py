@@ -72,7 +72,7 @@ class Worker:
             env=env,
             cwd=root,
         )
-        self._read()  # {"ready": true} once compiled
+        self.ready = self._read()  # {"ready": true, ...} once compiled
 
     def _read(self) -> dict:
         line = self.proc.stdout.readline()
@@ -86,6 +86,14 @@ class Worker:
         self.proc.stdin.flush()
         self.last = self._read()
         return float(np.median(self.last["seconds"]))
+
+    def outputs(self, path: Path) -> dict[str, np.ndarray]:
+        """The batch-1 forecast of the side's initial parameters, as arrays by leaf."""
+        self.proc.stdin.write(json.dumps({"cmd": "outputs", "path": str(path)}) + "\n")
+        self.proc.stdin.flush()
+        self._read()
+        with np.load(path) as z:
+            return dict(z)
 
     def close(self) -> None:
         if self.proc.poll() is None:
@@ -140,6 +148,50 @@ def take_turns(
         if log is not None:
             log(i, times)
     return times, losses
+
+
+def env_turns(
+    setup: dict,
+    envs: dict[str, dict[str, str]],
+    roots: dict[str, Path],
+    alternations: int,
+    reps: int,
+    label: str = "",
+) -> dict:
+    """Two sides of the same setup, each in its own environment (and checkout), timed in
+    turns. ``envs``' first side is the baseline: ratios are second / first. Returns the
+    per-turn last train losses and, for each mode, the ratio summary; ``max_output_diff``
+    holds the sides' largest difference of each array of the batch-1 forecast from the
+    same initial parameters (the function's rounding, apart from the training's drift)."""
+    base, cand = envs
+
+    def log(i, times):
+        cells = [f"{m} {n} {t[n][-1]:.3f} s" for m, t in times.items() for n in envs]
+        print(f"  {label} turn {i}: " + ", ".join(cells), file=sys.stderr)
+
+    sides = {}
+    try:
+        for name, env in envs.items():
+            sides[name] = Worker(name, roots[name], setup, env)
+        times, losses = take_turns(sides, alternations, reps, log)
+        with tempfile.TemporaryDirectory() as tmp:
+            outs = {n: w.outputs(Path(tmp) / f"{n}.npz") for n, w in sides.items()}
+    finally:
+        for w in sides.values():
+            w.close()
+    diffs = {
+        k: float(np.max(np.abs(outs[cand][k].astype(np.float64) - outs[base][k]), initial=0.0))
+        for k in outs[base]
+        if k in outs[cand] and outs[base][k].shape == outs[cand][k].shape
+    }
+    return {
+        "ynn_fusions": {n: w.ready.get("ynn_fusions") for n, w in sides.items()},
+        "losses": losses,
+        "same_loss_every_turn": all(turn[base] == turn[cand] for turn in losses),
+        "max_loss_rel_diff": max(abs(t[cand] - t[base]) / abs(t[base]) for t in losses),
+        "max_output_diff": diffs,
+        "modes": {mode: ratio_summary(t, cand, base) for mode, t in times.items()},
+    }
 
 
 def ratio_summary(times: dict[str, list[float]], num: str, den: str) -> dict:

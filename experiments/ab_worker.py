@@ -5,6 +5,8 @@ commands on stdin with timings on stdout, one JSON line each:
 
     {"cmd": "train", "reps": N}   -> {"seconds": [...], "loss": x}   N train steps of one batch
     {"cmd": "infer", "reps": N}   -> {"seconds": [...], "loss": null} N batch-1 forecasts
+    {"cmd": "outputs", "path": P} -> {"path": P}   the batch-1 forecast of the initial
+                                                   parameters, its arrays saved to P (.npz)
     {"cmd": "quit"}
 
 This file runs against other revisions too, so it uses only the long-standing public
@@ -54,20 +56,33 @@ def setup(root: str, preset_name: str, sets: list[str], data: str, batch: int):
     one = pack(take(stacked, np.arange(1)), full_budgets(stacked, 1))
     trainer = _trainer_class()(cfg, 1000)
     state = trainer.init(train_batch)
+    initial = jax.tree.map(np.asarray, state["params"])  # on the host: a step may donate
     state, parts = trainer.train_step(state, train_batch)  # compile
     jax.block_until_ready(parts)
     jax.block_until_ready(trainer.predict(state["params"], one))  # compile
-    return trainer, state, train_batch, one
+    return trainer, state, train_batch, one, initial
 
 
 def main() -> int:
     args = json.loads(sys.argv[1])
-    trainer, state, batch, one = setup(**args)
-    print(json.dumps({"ready": True}), flush=True)
+    trainer, state, batch, one, initial = setup(**args)
+    try:  # whether XLA hands work to YNNPACK here (unknown to revisions before the check)
+        from hgcrn_jax.hostenv import ynn_fusions_active
+    except ImportError:
+        ynn = None
+    else:
+        ynn = ynn_fusions_active()
+    print(json.dumps({"ready": True, "ynn_fusions": ynn}), flush=True)
     for line in sys.stdin:
         cmd = json.loads(line)
         if cmd["cmd"] == "quit":
             break
+        if cmd["cmd"] == "outputs":
+            out = trainer.predict(initial, one)
+            leaves = jax.tree_util.tree_leaves_with_path(out)
+            np.savez(cmd["path"], **{jax.tree_util.keystr(k): np.asarray(v) for k, v in leaves})
+            print(json.dumps({"path": cmd["path"]}), flush=True)
+            continue
         times, loss = [], None
         for _ in range(cmd["reps"]):
             t = time.perf_counter()

@@ -14,13 +14,12 @@ from __future__ import annotations
 
 import argparse
 import os
-import sys
 from contextlib import ExitStack
 from pathlib import Path
 
 import numpy as np
 
-from experiments.ab import ROOT, Worker, ratio_summary, take_turns, worktree
+from experiments.ab import ROOT, env_turns, worktree
 from hgcrn_jax.fsutil import write_bytes_atomic, write_json_atomic
 from hgcrn_jax.hostenv import TUNABLE
 from hgcrn_jax.provenance import cpu_name
@@ -44,31 +43,11 @@ def compare(
         roots = {"4k": ROOT, "huge": ROOT}
         if against:
             roots["4k"], sha = stack.enter_context(worktree(against))
-        out = _turns(preset, batch, setup, envs, roots, alternations, reps)
+        out = {"preset": preset, "batch": batch}
+        out |= env_turns(setup, envs, roots, alternations, reps, label=preset)
     if against:
         out["against"], out["same_loss_every_turn"] = sha, None  # other code: not comparable
     return out
-
-
-def _turns(preset, batch, setup, envs, roots, alternations, reps) -> dict:
-    def log(i, times):
-        cells = [f"{m} {n} {t[n][-1]:.3f} s" for m, t in times.items() for n in envs]
-        print(f"  {preset} turn {i}: " + ", ".join(cells), file=sys.stderr)
-
-    sides = {}
-    try:
-        for name, env in envs.items():
-            sides[name] = Worker(name, roots[name], setup, env)
-        times, losses = take_turns(sides, alternations, reps, log)
-    finally:
-        for w in sides.values():
-            w.close()
-    return {
-        "preset": preset,
-        "batch": batch,
-        "same_loss_every_turn": all(turn["4k"] == turn["huge"] for turn in losses),
-        "modes": {mode: ratio_summary(t, "huge", "4k") for mode, t in times.items()},
-    }
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -180,7 +180,31 @@ def test_the_figure_grid_tiles_eval_figures(trained_run, av2_sample_dir, tmp_pat
     assert img.shape[1] == 800 and img.shape[0] >= 400  # two 400-pixel tiles side by side
 
 
-def test_the_ab_benchmark_times_both_checkouts_in_turns_and_cleans_up(av2_sample_dir):
+def _xla_flag_benchmark(av2_sample_dir, tmp_path):
+    """The two sides differ in XLA_FLAGS only: the baseline compiles YNNPACK fusions, the
+    other none; both take the same steps, so their losses and forecasts agree to rounding."""
+    from experiments.bench_xla_flags import main as xla_main
+    from hgcrn_jax.hostenv import YNN_FLAG
+
+    out = tmp_path / "xla"
+    argv = ["--presets", "tiny", "--data", str(av2_sample_dir.parent), "--batch", "1"]
+    argv += ["--set", "model.hidden=16", "--set", "model.num_gcm_layers=1"]
+    assert xla_main([*argv, "--alternations", "2", "--reps", "1", "--out", str(out)]) == 0
+    (row,) = json.loads(out.with_suffix(".json").read_text())["rows"]
+    # only the YNNPACK flag differs between the sides
+    base, cand = row["xla_flags"]["ynn"] or "", row["xla_flags"]["no-ynn"]
+    assert "ynn_fusion_type" not in base and cand == f"{base} {YNN_FLAG}".strip()
+    assert row["ynn_fusions"]["no-ynn"] is False
+    for mode in ("train", "infer"):
+        assert len(row["modes"][mode]["no-ynn s"]) == len(row["modes"][mode]["ynn s"]) == 2
+    assert len(row["losses"]) == 2 and row["max_loss_rel_diff"] < 1e-4
+    assert row["max_output_diff"] and max(row["max_output_diff"].values()) < 0.05  # metres
+    assert "| tiny |" in out.with_suffix(".md").read_text()
+
+
+def test_the_ab_benchmarks_time_both_sides_in_turns_and_clean_up(av2_sample_dir, tmp_path):
+    """bench_model --against (two checkouts), then bench_xla_flags (two XLA settings) on
+    the same setup, whose fusions-off side finds its programs in the session's cache."""
     import subprocess
 
     import numpy as np
@@ -206,6 +230,7 @@ def test_the_ab_benchmark_times_both_checkouts_in_turns_and_cleans_up(av2_sample
     assert "hgcrn-ab-" not in listed  # the temporary worktree is gone
     with pytest.raises(SystemExit, match="not a git revision"):
         compare("no-such-rev", "tiny", av2_sample_dir.parent, 1, sets=sets)
+    _xla_flag_benchmark(av2_sample_dir, tmp_path)
 
 
 def test_the_error_breakdown_splits_the_best_mode_error_along_and_across_the_heading():

@@ -1,5 +1,6 @@
 """hostenv: the process starts again once with glibc's huge-page tunable added, keeping
-its arguments, its other tunables and its PID; opted out or already set, nothing moves."""
+its arguments, its other tunables and its PID; importing the package turns XLA's YNNPACK
+fusions off before the first computation. Opted out or already set, nothing moves."""
 
 from __future__ import annotations
 
@@ -10,7 +11,15 @@ import sys
 
 import pytest
 
-from hgcrn_jax.hostenv import OPT_OUT, TUNABLE, glibc_supports_hugetlb, with_hugepages
+from hgcrn_jax.hostenv import (
+    OPT_OUT,
+    TUNABLE,
+    XLA_OPT_OUT,
+    YNN_FLAG,
+    glibc_supports_hugetlb,
+    with_hugepages,
+    with_xla_flags,
+)
 
 
 def test_the_tunable_is_added_beside_others_and_never_twice():
@@ -53,3 +62,49 @@ def test_a_command_starts_again_with_the_tunable_and_its_arguments(opt_out):
     first, again = lines  # printed once before and once after the re-execution
     assert first["tunables"] is None and again["tunables"] == TUNABLE
     assert again["pid"] == first["pid"] and again["argv"] == first["argv"] == ["a b", "--x"]
+
+
+def test_the_xla_flag_is_added_beside_others_and_the_users_own_value_kept():
+    assert with_xla_flags({})["XLA_FLAGS"] == YNN_FLAG
+    kept = with_xla_flags({"XLA_FLAGS": "--xla_cpu_multi_thread_eigen=false", "X": "1"})
+    assert kept == {"XLA_FLAGS": f"--xla_cpu_multi_thread_eigen=false {YNN_FLAG}", "X": "1"}
+    assert with_xla_flags({"XLA_FLAGS": YNN_FLAG}) is None
+    assert with_xla_flags({"XLA_FLAGS": "--xla_cpu_experimental_ynn_fusion_type=dot"}) is None
+    assert with_xla_flags({XLA_OPT_OUT: "0"}) is None
+
+
+FUSIONS = """
+import json, os
+import jax.numpy as jnp
+if os.environ.get("RUN_FIRST"):
+    jnp.ones(2).block_until_ready()  # the backend starts before the package is imported
+import hgcrn_jax
+from hgcrn_jax.hostenv import ynn_fusions_active
+print(json.dumps({"flags": os.environ.get("XLA_FLAGS"), "ynn": ynn_fusions_active()}))
+"""
+
+
+def _fusions(**env: str) -> dict:
+    base = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", XLA_OPT_OUT)}
+    out = subprocess.run(
+        [sys.executable, "-c", FUSIONS],
+        env={**base, **env},
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=True,
+    ).stdout
+    return json.loads(out.splitlines()[-1])
+
+
+def test_importing_the_package_turns_the_ynnpack_fusions_off():
+    xla_default = _fusions(**{XLA_OPT_OUT: "0"})
+    if not xla_default["ynn"]:
+        pytest.skip("this jaxlib compiles no YNNPACK fusion: the flag has nothing to turn off")
+    assert xla_default["flags"] is None  # opted out: XLA_FLAGS untouched
+    assert _fusions() == {"flags": YNN_FLAG, "ynn": False}
+    # the user's own XLA_FLAGS are kept, the flag added after them
+    eigen = "--xla_cpu_multi_thread_eigen=false"
+    assert _fusions(XLA_FLAGS=eigen) == {"flags": f"{eigen} {YNN_FLAG}", "ynn": False}
+    # a backend started before the import keeps XLA's defaults, and says so
+    assert _fusions(RUN_FIRST="1")["ynn"] is True

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from hgcrn_jax.errors import CorruptFileError
+from hgcrn_jax.hostenv import ynn_fusions_active
 from hgcrn_jax.provenance import ENVIRONMENT_FILE, read_environment, record_environment
 
 
@@ -23,6 +24,8 @@ def test_a_trained_run_records_the_versions_it_was_trained_with(trained_run):
     assert e["backend"] == jax.default_backend() and e["devices"]
     assert e["python"].count(".") == 2
     assert e["glibc_tunables"] == os.environ.get("GLIBC_TUNABLES")  # the allocator's settings
+    assert e["xla_flags"] == os.environ.get("XLA_FLAGS")
+    assert e["ynn_fusions"] is ynn_fusions_active()  # what this process compiles with
 
 
 def test_each_invocation_adds_an_entry_and_a_broken_record_is_refused(tmp_path):

@@ -1,4 +1,7 @@
-"""Large host buffers on transparent huge pages (glibc's ``glibc.malloc.hugetlb=1``).
+"""The host settings this project runs XLA's CPU backend with: large host buffers on
+transparent huge pages, and XLA's YNNPACK fusions off.
+
+Huge pages (glibc's ``glibc.malloc.hugetlb=1``).
 
 XLA's CPU backend allocates each execution's temporary buffers with malloc and frees them
 after: at the standard preset a train step maps and unmaps gigabytes, and with 4 KiB pages
@@ -15,6 +18,17 @@ inference gains nothing measurable, so eval does not). The Makefile exports it f
 target.
 ``HGCRN_JAX_HUGEPAGES=0`` leaves the process as it is. Elsewhere (not Linux, another C
 library, glibc before 2.35) nothing changes.
+
+YNNPACK fusions (``--xla_cpu_experimental_ynn_fusion_type=``). XLA's CPU backend hands
+dots, element-wise chains and reductions to YNNPACK, where it can; on this model's many
+small operations XLA's own kernels are faster (``experiments/bench_xla_flags.py``), and
+the library's reduction fusions have been slow or wrong in some versions (public XLA and
+JAX issues: openxla/xla#46351, jax-ml/jax#37465). XLA reads ``XLA_FLAGS`` when its CPU
+backend starts, at the first JAX computation of the process, so importing ``hgcrn_jax``
+adds the flag to ``XLA_FLAGS`` (``use_xla_flags``), unless the user's ``XLA_FLAGS``
+already sets it or ``HGCRN_JAX_XLA_FLAGS=0``. A process that ran a JAX computation before
+importing ``hgcrn_jax`` keeps XLA's defaults; ``ynn_fusions_active()`` says which, and a
+run's ``environment.json`` records it.
 """
 
 from __future__ import annotations
@@ -26,6 +40,8 @@ from collections.abc import Mapping
 
 TUNABLE = "glibc.malloc.hugetlb=1"
 OPT_OUT = "HGCRN_JAX_HUGEPAGES"
+YNN_FLAG = "--xla_cpu_experimental_ynn_fusion_type="
+XLA_OPT_OUT = "HGCRN_JAX_XLA_FLAGS"
 
 
 def glibc_supports_hugetlb() -> bool:
@@ -60,3 +76,36 @@ def use_hugepages() -> None:
     sys.stdout.flush()
     sys.stderr.flush()
     os.execve(sys.executable, sys.orig_argv, env)
+
+
+def with_xla_flags(env: Mapping[str, str]) -> dict[str, str] | None:
+    """``env`` with the YNNPACK fusions turned off in ``XLA_FLAGS`` (other flags kept), or
+    None where nothing is to change: the flag already given (any value), or opted out."""
+    if env.get(XLA_OPT_OUT, "1") == "0":
+        return None
+    flags = env.get("XLA_FLAGS", "")
+    name = YNN_FLAG.rstrip("=")
+    if any(f.split("=")[0] == name for f in flags.split()):
+        return None
+    return {**env, "XLA_FLAGS": f"{flags} {YNN_FLAG}".strip()}
+
+
+def use_xla_flags() -> None:
+    """Set this process's ``XLA_FLAGS`` as ``with_xla_flags`` says; it takes effect if no
+    JAX computation has run yet."""
+    env = with_xla_flags(os.environ)
+    if env is not None:
+        os.environ["XLA_FLAGS"] = env["XLA_FLAGS"]
+
+
+def ynn_fusions_active() -> bool:
+    """Whether XLA's CPU backend of this process hands work to YNNPACK: a small dense
+    layer is compiled and its program read (False on other backends)."""
+    import jax
+    import jax.numpy as jnp
+
+    if jax.default_backend() != "cpu":
+        return False
+    x = jnp.ones((64, 64), jnp.float32)
+    text = jax.jit(lambda a, b: jnp.sum(jax.nn.relu(a @ b), axis=0)).lower(x, x).compile()
+    return '"kind":"__ynn_fusion"' in text.as_text()  # the fusion's backend config

@@ -18,6 +18,7 @@ from typing import Any
 
 from hgcrn_jax.errors import CorruptFileError
 from hgcrn_jax.fsutil import write_json_atomic
+from hgcrn_jax.hostenv import ynn_fusions_active
 
 ENVIRONMENT_FILE = "environment.json"
 PACKAGES = (
@@ -87,6 +88,9 @@ def environment() -> dict[str, Any]:
         "platform": platform.platform(),
         # the allocator's settings (hostenv: huge pages move speed, not numbers)
         "glibc_tunables": os.environ.get("GLIBC_TUNABLES"),
+        # XLA's flags and whether YNNPACK fusions compiled in (hostenv: they move rounding)
+        "xla_flags": os.environ.get("XLA_FLAGS"),
+        "ynn_fusions": ynn_fusions_active(),
     }
 
 
