@@ -7,6 +7,7 @@ import platform
 from pathlib import Path
 
 from hgcrn_jax.fsutil import write_bytes_atomic, write_json_atomic
+from hgcrn_jax.hostenv import ynn_fusions_active
 from hgcrn_jax.provenance import cpu_name
 
 OUT = Path("bench_results")
@@ -18,6 +19,10 @@ def machine() -> dict:
         "cores": os.cpu_count(),
         "python": platform.python_version(),
         "platform": platform.platform(),
+        # the host settings that move speed (hostenv)
+        "glibc_tunables": os.environ.get("GLIBC_TUNABLES"),
+        "xla_flags": os.environ.get("XLA_FLAGS"),
+        "ynn_fusions": ynn_fusions_active(),
     }
 
 
@@ -40,7 +45,8 @@ def write(name: str, rows: list[dict], columns: list[str], extra: dict | None = 
     write_bytes_atomic(
         OUT / f"{name}.md",
         (
-            f"machine: {info['machine']['cpu']}, {info['machine']['cores']} cores\n\n" + table
+            f"machine: {info['machine']['cpu']}, {info['machine']['cores']} cores, "
+            f"YNNPACK fusions {'on' if info['machine']['ynn_fusions'] else 'off'}\n\n" + table
         ).encode(),
     )
     print(table)

@@ -189,11 +189,14 @@ def test_forecasts_do_not_depend_on_batch_mates(trained_run, tiny_processed):
     whole, s_whole = predict_split(model.predict, model.params, data, tight)
     perm = np.random.default_rng(1).permutation(n)
     shuf, s_shuf = predict_split(model.predict, model.params, take(data, perm), tight)
+    # up to float32 rounding: every point passes through the agent's frame, tens of metres
+    # from the scene's origin, where a few ulps are 1e-5 m (0.05 mm is far below any
+    # cross-talk)
     for i in range(n):
         alone, s_alone = predict_split(model.predict, model.params, take(data, [i]), tight)
-        np.testing.assert_allclose(whole[i], alone[0], rtol=0, atol=1e-5)
+        np.testing.assert_allclose(whole[i], alone[0], rtol=0, atol=5e-5)
         np.testing.assert_allclose(s_whole[i], s_alone[0], rtol=0, atol=1e-5)
-    np.testing.assert_allclose(shuf, whole[perm], rtol=0, atol=1e-5)
+    np.testing.assert_allclose(shuf, whole[perm], rtol=0, atol=5e-5)
     np.testing.assert_allclose(s_shuf, s_whole[perm], rtol=0, atol=1e-5)
     # a scene larger than any budget gets a batch of its own, with budgets that fit it
     tiny = replace(model.budgets, lanes=8, e1=8)

@@ -59,9 +59,11 @@ for i in range(3):  # global batch i: scenes 4i..4i+3 (mod the split); this proc
     mine = pack(take(rows, scenes[2 * me : 2 * me + 2]), two)
     s1, p1 = t1.train_step(jax.device_put(host, jax.local_devices()[0]), b1)
     s2, p2 = t2.step(t2.place(host), t2.put(mine))
-    a = jax.tree.leaves(distributed.local_copy(s2["params"]))
-    diffs.append(max(float(np.abs(np.asarray(x) - np.asarray(y)).max())
-                     for x, y in zip(a, jax.tree.leaves(s1["params"]))))
+    h = jax.tree.leaves(host["params"])
+    u1, u2 = (np.concatenate([(np.asarray(x) - y).ravel() for x, y in zip(jax.tree.leaves(t), h)])
+              for t in (s1["params"], distributed.local_copy(s2["params"])))
+    n1 = float(np.linalg.norm(u1))  # the update's relative difference (test_parallel)
+    diffs.append(float(np.linalg.norm(u2 - u1)) / n1 if n1 else float(np.linalg.norm(u2) > 0))
     losses.append([float(p1["loss"]), float(distributed.local_copy(p2["loss"]))])
     host = jax.tree.map(np.asarray, distributed.local_copy(s2))
 
@@ -119,7 +121,7 @@ def test_two_processes_train_like_one_device_and_resume(tiny_processed, tmp_path
     res = json.loads(next(x for x in outs[0][0].splitlines() if x.startswith('{"losses"')))
     losses = np.array(res["losses"])  # (3, 2): one device, two processes
     np.testing.assert_allclose(losses[:, 1], losses[:, 0], rtol=1e-5)
-    assert res["param_diff"] < 1e-4  # as in test_parallel: rounding through Adam's steps
+    assert res["param_diff"] < 1e-2  # each step's update, as in test_parallel
     assert any("resumed from step 3" in line for line in res["log"])
     # the two-process checkpoints restore in this single process, as eval loads them
     a, b = (_latest(tmp_path / r) for r in ("resumed", "straight"))
