@@ -86,6 +86,16 @@ def compare(
     return out
 
 
+def diffs(row: dict) -> str:
+    """The table's difference cells: loss, trajectories, scores ("—" against another
+    revision, whose parameters and function are not this checkout's)."""
+    if "against" in row:
+        return "— | — | — |"
+    d = row["max_output_diff"]
+    cells = [row["max_loss_rel_diff"], d.get("[0]", np.nan), d.get("[1]", np.nan)]
+    return " | ".join(f"{x:.1e}" for x in cells) + " |"
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--data", type=Path, default=Path("data/sim/val"), help="raw AV2 scenes")
@@ -139,9 +149,7 @@ def main(argv: list[str] | None = None) -> int:
             f"| {np.median(t[f'{CAND} s']):.2f} s "
             f"| {t['ratio mean']:.2f} ± {t['ratio std']:.2f} "
             f"| {ib:.0f} ms | {ic:.0f} ms "
-            f"| {i['ratio mean']:.2f} ± {i['ratio std']:.2f} | {r['max_loss_rel_diff']:.1e} "
-            f"| {r['max_output_diff'].get('[0]', np.nan):.1e} "
-            f"| {r['max_output_diff'].get('[1]', np.nan):.1e} |"
+            f"| {i['ratio mean']:.2f} ± {i['ratio std']:.2f} | " + diffs(r)
         )
     text = "\n".join(lines) + "\n"
     print(text)
