@@ -11,6 +11,7 @@ import sys
 
 import pytest
 
+from hgcrn_jax import hostenv
 from hgcrn_jax.hostenv import (
     OPT_OUT,
     TUNABLE,
@@ -64,13 +65,16 @@ def test_a_command_starts_again_with_the_tunable_and_its_arguments(opt_out):
     assert again["pid"] == first["pid"] and again["argv"] == first["argv"] == ["a b", "--x"]
 
 
-def test_the_xla_flag_is_added_beside_others_and_the_users_own_value_kept():
+def test_the_xla_flag_is_added_beside_others_and_the_users_own_value_kept(monkeypatch):
     assert with_xla_flags({})["XLA_FLAGS"] == YNN_FLAG
     kept = with_xla_flags({"XLA_FLAGS": "--xla_cpu_multi_thread_eigen=false", "X": "1"})
     assert kept == {"XLA_FLAGS": f"--xla_cpu_multi_thread_eigen=false {YNN_FLAG}", "X": "1"}
     assert with_xla_flags({"XLA_FLAGS": YNN_FLAG}) is None
     assert with_xla_flags({"XLA_FLAGS": "--xla_cpu_experimental_ynn_fusion_type=dot"}) is None
     assert with_xla_flags({XLA_OPT_OUT: "0"}) is None
+    # an older jaxlib would stop on the unknown flag: it is left alone
+    monkeypatch.setattr(hostenv.metadata, "version", lambda name: "0.4.30")
+    assert with_xla_flags({}) is None
 
 
 FUSIONS = """

@@ -26,7 +26,8 @@ the library's reduction fusions have been slow or wrong in some versions (public
 JAX issues: openxla/xla#46351, jax-ml/jax#37465). XLA reads ``XLA_FLAGS`` when its CPU
 backend starts, at the first JAX computation of the process, so importing ``hgcrn_jax``
 adds the flag to ``XLA_FLAGS`` (``use_xla_flags``), unless the user's ``XLA_FLAGS``
-already sets it or ``HGCRN_JAX_XLA_FLAGS=0``. A process that ran a JAX computation before
+already sets it or ``HGCRN_JAX_XLA_FLAGS=0`` (or jaxlib is older than 0.10, where XLA
+would stop on the unknown flag). A process that ran a JAX computation before
 importing ``hgcrn_jax`` keeps XLA's defaults; ``ynn_fusions_active()`` says which, and a
 run's ``environment.json`` records it.
 """
@@ -37,6 +38,7 @@ import os
 import platform
 import sys
 from collections.abc import Mapping
+from importlib import metadata
 
 TUNABLE = "glibc.malloc.hugetlb=1"
 OPT_OUT = "HGCRN_JAX_HUGEPAGES"
@@ -78,10 +80,21 @@ def use_hugepages() -> None:
     os.execve(sys.executable, sys.orig_argv, env)
 
 
+def jaxlib_knows_ynn_flag() -> bool:
+    """Whether the installed jaxlib is one measured with the flag (0.10 or newer). XLA
+    stops the process on a flag it does not know, and older jaxlibs predate this one."""
+    try:
+        major, minor = (int(x) for x in metadata.version("jaxlib").split(".")[:2])
+    except (metadata.PackageNotFoundError, ValueError):
+        return False
+    return (major, minor) >= (0, 10)
+
+
 def with_xla_flags(env: Mapping[str, str]) -> dict[str, str] | None:
     """``env`` with the YNNPACK fusions turned off in ``XLA_FLAGS`` (other flags kept), or
-    None where nothing is to change: the flag already given (any value), or opted out."""
-    if env.get(XLA_OPT_OUT, "1") == "0":
+    None where nothing is to change: the flag already given (any value), opted out, or a
+    jaxlib that predates it."""
+    if env.get(XLA_OPT_OUT, "1") == "0" or not jaxlib_knows_ynn_flag():
         return None
     flags = env.get("XLA_FLAGS", "")
     name = YNN_FLAG.rstrip("=")
