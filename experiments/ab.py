@@ -25,6 +25,9 @@ from pathlib import Path
 
 import numpy as np
 
+from hgcrn_jax.fsutil import write_bytes_atomic, write_json_atomic
+from hgcrn_jax.provenance import cpu_name
+
 ROOT = Path(__file__).resolve().parents[1]
 WORKER = Path(__file__).resolve().parent / "ab_worker.py"
 
@@ -192,6 +195,26 @@ def env_turns(
         "max_output_diff": diffs,
         "modes": {mode: ratio_summary(t, cand, base) for mode, t in times.items()},
     }
+
+
+def timing_cells(row: dict, base: str, cand: str) -> str:
+    """A table row's timing cells of an ``env_turns`` result: train step of each side and
+    their ratio, then batch-1 of each side and their ratio."""
+    t, i = row["modes"]["train"], row["modes"]["infer"]
+    return (
+        f"{np.median(t[f'{base} s']):.2f} s | {np.median(t[f'{cand} s']):.2f} s "
+        f"| {t['ratio mean']:.2f} ± {t['ratio std']:.2f} "
+        f"| {1e3 * np.median(i[f'{base} s']):.0f} ms | {1e3 * np.median(i[f'{cand} s']):.0f} ms "
+        f"| {i['ratio mean']:.2f} ± {i['ratio std']:.2f}"
+    )
+
+
+def write_results(out: Path, lines: list[str], rows: list[dict]) -> None:
+    """Print the markdown ``lines`` and write them to ``out``.md, the rows to ``out``.json."""
+    text = "\n".join(lines) + "\n"
+    print(text)
+    write_json_atomic(out.with_suffix(".json"), {"cpu": cpu_name(), "rows": rows})
+    write_bytes_atomic(out.with_suffix(".md"), text.encode())
 
 
 def ratio_summary(times: dict[str, list[float]], num: str, den: str) -> dict:

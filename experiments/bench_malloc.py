@@ -17,18 +17,9 @@ import os
 from contextlib import ExitStack
 from pathlib import Path
 
-import numpy as np
-
-from experiments.ab import ROOT, env_turns, worktree
-from hgcrn_jax.fsutil import write_bytes_atomic, write_json_atomic
-from hgcrn_jax.hostenv import TUNABLE
+from experiments.ab import ROOT, env_turns, timing_cells, worktree, write_results
+from hgcrn_jax.hostenv import TUNABLE, without_hugepages
 from hgcrn_jax.provenance import cpu_name
-
-
-def _without_tunable(env: dict[str, str]) -> dict[str, str]:
-    kept = [t for t in env.get("GLIBC_TUNABLES", "").split(":") if t and t != TUNABLE]
-    out = {k: v for k, v in env.items() if k != "GLIBC_TUNABLES"}
-    return {**out, "GLIBC_TUNABLES": ":".join(kept)} if kept else out
 
 
 def compare(
@@ -37,7 +28,7 @@ def compare(
     """Time the two sides in turns; with ``against``, the side without the tunable runs
     that git revision's code (a temporary worktree), as it ran before this setting."""
     setup = {"preset_name": preset, "sets": [], "data": str(data.resolve()), "batch": batch}
-    off = _without_tunable(dict(os.environ))
+    off = without_hugepages(os.environ)
     envs = {"4k": off, "huge": {**off, "GLIBC_TUNABLES": TUNABLE}}
     with ExitStack() as stack:
         roots = {"4k": ROOT, "huge": ROOT}
@@ -87,17 +78,9 @@ def main(argv: list[str] | None = None) -> int:
         "|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
-        t, i = r["modes"]["train"], r["modes"]["infer"]
-        lines.append(
-            f"| {r['preset']} | {np.median(t['4k s']):.2f} s | {np.median(t['huge s']):.2f} s "
-            f"| {t['ratio mean']:.2f} ± {t['ratio std']:.2f} "
-            f"| {1e3 * np.median(i['4k s']):.0f} ms | {1e3 * np.median(i['huge s']):.0f} ms "
-            f"| {i['ratio mean']:.2f} ± {i['ratio std']:.2f} | {r['same_loss_every_turn']} |"
-        )
-    text = "\n".join(lines) + "\n"
-    print(text)
-    write_json_atomic(args.out.with_suffix(".json"), {"cpu": cpu_name(), "rows": rows})
-    write_bytes_atomic(args.out.with_suffix(".md"), text.encode())
+        cells = timing_cells(r, "4k", "huge")
+        lines.append(f"| {r['preset']} | {cells} | {r['same_loss_every_turn']} |")
+    write_results(args.out, lines, rows)
     return 0
 
 

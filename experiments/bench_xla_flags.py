@@ -27,9 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments.ab import ROOT, env_turns, worktree
-from hgcrn_jax.fsutil import write_bytes_atomic, write_json_atomic
-from hgcrn_jax.hostenv import TUNABLE, XLA_OPT_OUT, YNN_FLAG, with_hugepages
+from experiments.ab import ROOT, env_turns, timing_cells, worktree, write_results
+from hgcrn_jax.hostenv import XLA_OPT_OUT, YNN_FLAG, with_hugepages, without_hugepages
 from hgcrn_jax.provenance import cpu_name
 
 BASE, CAND = "ynn", "no-ynn"
@@ -51,11 +50,7 @@ def sides(env: dict[str, str], against: bool) -> dict[str, dict[str, str]]:
     cand = {**base, "XLA_FLAGS": f"{flags} {YNN_FLAG}".strip()}
     del cand[XLA_OPT_OUT]
     if against:  # each side as it runs by default: the revision before without huge pages
-        tunables = [t for t in base.get("GLIBC_TUNABLES", "").split(":") if t and t != TUNABLE]
-        base = {k: v for k, v in base.items() if k != "GLIBC_TUNABLES"}
-        if tunables:
-            base["GLIBC_TUNABLES"] = ":".join(tunables)
-        cand = with_hugepages(cand) or cand
+        base, cand = without_hugepages(base), with_hugepages(cand) or cand
     return {BASE: base, CAND: cand}
 
 
@@ -142,19 +137,8 @@ def main(argv: list[str] | None = None) -> int:
         "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
-        t, i = r["modes"]["train"], r["modes"]["infer"]
-        ib, ic = (1e3 * np.median(i[f"{n} s"]) for n in (BASE, CAND))
-        lines.append(
-            f"| {r['preset']} | {np.median(t[f'{BASE} s']):.2f} s "
-            f"| {np.median(t[f'{CAND} s']):.2f} s "
-            f"| {t['ratio mean']:.2f} ± {t['ratio std']:.2f} "
-            f"| {ib:.0f} ms | {ic:.0f} ms "
-            f"| {i['ratio mean']:.2f} ± {i['ratio std']:.2f} | " + diffs(r)
-        )
-    text = "\n".join(lines) + "\n"
-    print(text)
-    write_json_atomic(args.out.with_suffix(".json"), {"cpu": cpu_name(), "rows": rows})
-    write_bytes_atomic(args.out.with_suffix(".md"), text.encode())
+        lines.append(f"| {r['preset']} | {timing_cells(r, BASE, CAND)} | " + diffs(r))
+    write_results(args.out, lines, rows)
     return 0
 
 

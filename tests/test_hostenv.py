@@ -20,6 +20,7 @@ from hgcrn_jax.hostenv import (
     glibc_supports_hugetlb,
     with_hugepages,
     with_xla_flags,
+    without_hugepages,
 )
 
 
@@ -30,6 +31,9 @@ def test_the_tunable_is_added_beside_others_and_never_twice():
     assert with_hugepages({"GLIBC_TUNABLES": TUNABLE}) is None
     assert with_hugepages({"GLIBC_TUNABLES": "glibc.malloc.hugetlb=0"}) is None  # the user's
     assert with_hugepages({OPT_OUT: "0"}) is None
+    # and taken out again, the others kept (the benchmarks' side without it)
+    assert without_hugepages(kept) == {"GLIBC_TUNABLES": "glibc.malloc.tcache_count=0", "X": "1"}
+    assert without_hugepages({"GLIBC_TUNABLES": TUNABLE, "X": "1"}) == {"X": "1"}
 
 
 SCRIPT = """

@@ -69,6 +69,13 @@ def with_hugepages(env: Mapping[str, str]) -> dict[str, str] | None:
     return {**env, "GLIBC_TUNABLES": f"{current}:{TUNABLE}" if current else TUNABLE}
 
 
+def without_hugepages(env: Mapping[str, str]) -> dict[str, str]:
+    """``env`` with the tunable taken out of ``GLIBC_TUNABLES`` (other tunables kept)."""
+    kept = [t for t in env.get("GLIBC_TUNABLES", "").split(":") if t and t != TUNABLE]
+    out = {k: v for k, v in env.items() if k != "GLIBC_TUNABLES"}
+    return {**out, "GLIBC_TUNABLES": ":".join(kept)} if kept else out
+
+
 def use_hugepages() -> None:
     """Re-execute this command (same interpreter, same arguments, same PID) with the
     tunable, where glibc supports it and it is not set; otherwise return."""
