@@ -55,6 +55,9 @@ def test_the_artifact_forecasts_like_the_live_model_without_model_code(
         )
     assert 2 <= len(info["buckets"]) <= 4  # the run's padding buckets, one program each
     assert info["platforms"] == ["cpu", "cuda"] and info["checkpoint"]["kind"] == "best"
+    cal = json.loads((trained_run / "calibration.json").read_text())
+    assert info["top_mode_temperature"] == cal["top_mode_temperature"]
+    assert load_artifact(art).top_mode_temperature == cal["top_mode_temperature"]
     got = tmp_path / "got.npz"
     proc = subprocess.run(
         [sys.executable, "-c", LOADER, str(art), str(av2_sample_dir), str(got)],

@@ -252,3 +252,63 @@ def test_the_top_mode_is_the_one_of_least_expected_endpoint_error():
     np.testing.assert_array_equal(np.sort(ranked, -1), np.sort(many, -1))  # a swap only
     with pytest.raises(ValueError, match="top_mode"):
         rank_top_mode(traj, p, "median")
+
+
+def test_flatter_risk_weights_move_the_top_mode_towards_the_central_one():
+    from hgcrn_jax.evaluation import probabilities, rank_top_mode
+
+    # endpoints 0, 10, 20, 30 and 60 m ahead; the 60 m mode is the most probable by far
+    ends = np.array([[0.0, 0.0], [10.0, 0.0], [20.0, 0.0], [30.0, 0.0], [60.0, 0.0]])
+    traj = np.repeat(ends[:, None, :], 4, axis=1)[None]  # (1, K=5, F=4, 2)
+    p = np.array([[0.1, 0.1, 0.1, 0.1, 0.6]])
+    # under p itself: expected |end_k - end_j| = 42, 34, 28, 24 and 18 m -> mode 4 stays
+    np.testing.assert_array_equal(rank_top_mode(traj, p, "expected_error"), p)
+    # under uniform weights: 24, 18, 16, 18 and 36 m -> the middle mode 2 becomes the top
+    flat = np.full((1, 5), 0.2)
+    out = rank_top_mode(traj, p, "expected_error", flat)
+    np.testing.assert_allclose(out, [[0.1, 0.1, 0.6, 0.1, 0.1]])
+    # probabilities(): T_top = T (or None) is the plain rule, a large T_top the flat one
+    scores = np.log(p)
+    np.testing.assert_allclose(probabilities(traj, scores, 1.0, "expected_error", 1.0), p)
+    np.testing.assert_allclose(probabilities(traj, scores, 1.0, "expected_error", None), p)
+    np.testing.assert_allclose(probabilities(traj, scores, 1.0, "expected_error", 1e6), out)
+    assert probabilities(traj, scores, 1.0, "probability", 1e6).argmax() == 4
+
+
+def test_the_top_mode_temperature_is_fitted_to_the_top_modes_endpoint_error():
+    """Truth at the central mode while the calibrated weights favour an extreme one: the
+    fit flattens the weights (T_top > T) and the top mode's error falls; with the truth
+    at the most probable mode nothing is gained and T_top stays T."""
+    from hgcrn_jax.evaluation import (
+        TOP_MODE_TEMPERATURE_FACTORS,
+        fit_top_mode_temperature,
+        probabilities,
+    )
+
+    S, A, K, F = 40, 1, 6, 60
+    rng = np.random.default_rng(3)
+    ends = np.array([0.0, 8.0, 10.0, 12.0, 14.0, 40.0])  # metres ahead; mode 5 an extreme one
+    ramp = np.linspace(0, 1, F)
+    forecasts = np.zeros((S, A, K, F, 2))
+    forecasts[..., 0] = ends[:, None] * ramp
+    forecasts += rng.normal(0, 0.01, forecasts.shape)
+    scores = np.log([0.05, 0.09, 0.09, 0.09, 0.09, 0.59]) + rng.normal(0, 0.02, (S, A, K))
+    temp = 1.0
+
+    def top_error(gt_end, t_top):
+        prob = probabilities(forecasts, scores, temp, "expected_error", t_top)
+        top = np.take_along_axis(forecasts[..., -1, 0], prob.argmax(-1)[..., None], -1)[..., 0]
+        return np.abs(top - gt_end).mean()
+
+    for truth, flatter in ((11.0, True), (40.0, False)):
+        gt = np.zeros((S, A, F, 2))
+        gt[..., 0] = truth * ramp
+        t_top = fit_top_mode_temperature(_all_eligible(gt), forecasts, scores, temp)
+        assert any(np.isclose(t_top, f * temp) for f in TOP_MODE_TEMPERATURE_FACTORS)
+        if flatter:
+            assert t_top > temp and top_error(truth, t_top) < top_error(truth, temp) - 5.0
+        else:
+            assert t_top == temp
+    empty = _all_eligible(gt)
+    empty["agent_mask"] = np.zeros_like(empty["agent_mask"])
+    assert fit_top_mode_temperature(empty, forecasts, scores, 0.7) == 0.7

@@ -771,6 +771,29 @@ def test_the_temperature_is_fitted_for_the_best_checkpoint_once_finished(
     assert cal["checkpoint_step"] == per_epoch  # best/, not the latest (2 * per_epoch)
     final = _json.loads((run / "final_val_metrics.json").read_text())
     assert final["checkpoint_step"] == per_epoch
+    # the top mode's risk temperature is fitted beside T, as a multiple of it
+    from hgcrn_jax.evaluation import TOP_MODE_TEMPERATURE_FACTORS
+
+    factor = cal["top_mode_temperature"] / cal["temperature"]
+    assert np.isclose(TOP_MODE_TEMPERATURE_FACTORS, factor).any()
+    assert final["top_mode_temperature"] == cal["top_mode_temperature"]
+    assert set(final["as_eval"]) == set(final["calibrated"])
+
+
+def test_a_calibration_from_before_the_top_mode_temperature_still_loads(tmp_path):
+    import json as _json
+
+    from hgcrn_jax.errors import CorruptFileError
+    from hgcrn_jax.runs import load_calibration, write_temperature
+
+    assert load_calibration(tmp_path) == (1.0, None)  # not calibrated yet
+    write_temperature(tmp_path, 0.5, "val, even positions", 7)
+    assert load_calibration(tmp_path) == (0.5, None)  # the risk weighed by the probabilities
+    write_temperature(tmp_path, 0.5, "val, even positions", 7, 1.25)
+    assert load_calibration(tmp_path) == (0.5, 1.25)
+    (tmp_path / "calibration.json").write_text(_json.dumps({"top_mode_temperature": 2.0}))
+    with pytest.raises(CorruptFileError, match="calibration.json: not a calibration"):
+        load_calibration(tmp_path)
 
 
 def test_stale_checkpoint_temporaries_are_removed(tiny_processed, tmp_path):

@@ -29,13 +29,16 @@ class Forecaster:
     params: object
     temperature: float = 1.0  # softmax temperature fitted on validation
     buckets: tuple = ()  # batch-1 padding budgets: the smallest that holds a scene is used
+    top_mode_temperature: float | None = None  # weighs the top mode's expected error
 
     @staticmethod
     def from_run(run: str | Path) -> Forecaster:
         from hgcrn_jax.inference import load_model
 
         m = load_model(Path(run))
-        return Forecaster(m.cfg, m.predict, m.params, m.temperature, m.buckets)
+        return Forecaster(
+            m.cfg, m.predict, m.params, m.temperature, m.buckets, m.top_mode_temperature
+        )
 
     @staticmethod
     def pretrained(name: str = "standard") -> Forecaster:
@@ -56,7 +59,8 @@ class Forecaster:
         batch = pack(rows, budgets)
         traj, scores = self.predict(self.params, batch)
         traj = np.asarray(traj)[0]
-        return traj, probabilities(traj, scores[0], self.temperature, self.cfg.model.top_mode)
+        how, top_t = self.cfg.model.top_mode, self.top_mode_temperature
+        return traj, probabilities(traj, scores[0], self.temperature, how, top_t)
 
     def forecast(
         self, scenario_dir: str | Path, all_agents: bool = False

@@ -34,23 +34,27 @@ def softmax(x: np.ndarray) -> np.ndarray:
     return e / e.sum(-1, keepdims=True)
 
 
-def rank_top_mode(traj: np.ndarray, probs: np.ndarray, how: str) -> np.ndarray:
+def rank_top_mode(
+    traj: np.ndarray, probs: np.ndarray, how: str, weights: np.ndarray | None = None
+) -> np.ndarray:
     """traj (..., K, F, 2), probs (..., K) -> probs with the top mode chosen by ``how``
     (``model.top_mode``). ``probability`` leaves them as they are. ``expected_error``
     gives the largest probability to the mode whose endpoint is nearest, in expectation
-    under ``probs`` themselves, to the endpoint of the mode that will turn out best:
-    argmin_k sum_j p_j |end_k - end_j|, the minimum-Bayes-risk choice for minFDE@1. Under
-    winner-takes-all training the most probable mode is often an extreme one (a braking
-    or an accelerating variant of the same path); the central one is what a single
-    forecast should be. The two modes swap probabilities, so the set of K probabilities,
-    and every K = 6 metric except through the Brier term of the best mode, is unchanged."""
+    under ``weights`` (..., K; ``probs`` where None), to the endpoint of the mode that
+    will turn out best: argmin_k sum_j w_j |end_k - end_j|, the minimum-Bayes-risk choice
+    for minFDE@1. Under winner-takes-all training the most probable mode is often an
+    extreme one (a braking or an accelerating variant of the same path); the central one
+    is what a single forecast should be. The two modes swap probabilities, so the set of
+    K probabilities, and every K = 6 metric except through the Brier term of the best
+    mode, is unchanged."""
     if how == "probability":
         return probs
     if how != "expected_error":
         raise ValueError(f"model.top_mode={how!r}: expected_error or probability")
+    w = probs if weights is None else weights
     end = traj[..., -1, :]  # (..., K, 2)
     dist = np.linalg.norm(end[..., :, None, :] - end[..., None, :, :], axis=-1)  # (..., K, K)
-    risk = (dist * probs[..., None, :]).sum(-1)  # (..., K)
+    risk = (dist * w[..., None, :]).sum(-1)  # (..., K)
     central, top = risk.argmin(-1)[..., None], probs.argmax(-1)[..., None]
     out = probs.copy()
     np.put_along_axis(out, central, np.take_along_axis(probs, top, -1), -1)
@@ -59,11 +63,21 @@ def rank_top_mode(traj: np.ndarray, probs: np.ndarray, how: str) -> np.ndarray:
 
 
 def probabilities(
-    traj: np.ndarray, scores: np.ndarray, temperature: float, top_mode: str
+    traj: np.ndarray,
+    scores: np.ndarray,
+    temperature: float,
+    top_mode: str,
+    top_mode_temperature: float | None = None,
 ) -> np.ndarray:
     """The forecast's probabilities (..., K) from the model's scores: softmax(scores / T),
-    the top mode chosen by ``top_mode`` (``rank_top_mode``)."""
-    return rank_top_mode(traj, softmax(np.asarray(scores, np.float64) / temperature), top_mode)
+    the top mode chosen by ``top_mode`` (``rank_top_mode``) with the expected error
+    weighed by softmax(scores / ``top_mode_temperature``) (by the probabilities
+    themselves where None: runs calibrated before it was fitted)."""
+    scores = np.asarray(scores, np.float64)
+    probs = softmax(scores / temperature)
+    if top_mode_temperature is None or top_mode_temperature == temperature:
+        return rank_top_mode(traj, probs, top_mode)
+    return rank_top_mode(traj, probs, top_mode, softmax(scores / top_mode_temperature))
 
 
 def predict_split(
@@ -123,6 +137,43 @@ def fit_temperature(
         for t in grid
     ]
     return float(grid[int(np.argmin(loss))])
+
+
+# top-mode temperatures tried, as multiples of the fitted T: 2^(k/6), k = -6..12
+TOP_MODE_TEMPERATURE_FACTORS = 2.0 ** (np.arange(-6, 13) / 6)
+
+
+def fit_top_mode_temperature(
+    data: dict[str, np.ndarray],
+    forecasts: np.ndarray,
+    scores: np.ndarray,
+    temperature: float,
+) -> float:
+    """The temperature T_top of the weights of ``expected_error``'s risk that minimises
+    the top mode's endpoint error (minFDE@1) over eligible agents, searched over
+    ``TOP_MODE_TEMPERATURE_FACTORS`` x ``temperature`` (ties: the factor nearest 1).
+
+    Why a second temperature: ``temperature`` calibrates the probability that each mode
+    is the best one (the Brier term), while the risk asks where the endpoint will be.
+    Each mode stands for a region of endpoints, not a point, so the risk under the
+    calibrated probabilities counts the chosen mode's own region as error-free and
+    leans towards the most probable, extreme, mode; flatter weights (T_top > T) lean
+    towards the central one. On the standard recipe's three seeds the fitted T_top is
+    1.6-2.8x T, and the top mode's held-out error falls for scored agents on val and
+    test (``experiments/top_mode_fit.py``)."""
+    _, mask = eligible({k: v[: len(forecasts)] for k, v in data.items()})
+    if not mask.any():
+        return float(temperature)
+    traj, q = forecasts[mask], np.asarray(scores, np.float64)[mask]
+    gt_end = data["target"][: len(forecasts)][mask][:, -1]  # (N, 2)
+    probs = softmax(q / temperature)
+    losses = []
+    for f in TOP_MODE_TEMPERATURE_FACTORS:
+        top = rank_top_mode(traj, probs, "expected_error", softmax(q / (f * temperature)))
+        end = np.take_along_axis(traj[:, :, -1], top.argmax(-1)[:, None, None], 1)[:, 0]
+        losses.append(np.linalg.norm(end - gt_end, axis=-1).mean())
+    tied = TOP_MODE_TEMPERATURE_FACTORS[np.asarray(losses) == min(losses)]
+    return float(tied[np.argmin(np.abs(np.log(tied)))] * temperature)
 
 
 def eligible(data: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:

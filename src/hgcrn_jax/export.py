@@ -16,7 +16,7 @@ Artifact (zip, ``ARTIFACT_VERSION``):
                          per-scenario budgets for a run without buckets)
     params.npz           the parameters, {"a/b/c": array}, pickle-free
     config.json          the run's full Config (the graph settings rebuild its arrays)
-    artifact.json        version, temperature, platforms, jax version, buckets, origin
+    artifact.json        version, temperatures, platforms, jax version, buckets, origin
 """
 
 from __future__ import annotations
@@ -71,6 +71,7 @@ def export(run: Path, out: Path, platforms: tuple[str, ...] = PLATFORMS) -> dict
     info = {
         "version": ARTIFACT_VERSION,
         "temperature": m.temperature,
+        "top_mode_temperature": m.top_mode_temperature,
         "platforms": list(platforms),
         "jax": jax.__version__,
         "from_run": Path(run).name,

@@ -47,6 +47,7 @@ class Model:
     temperature: float
     checkpoint: dict  # kind (best | latest | packaged), step and metadata of what was loaded
     buckets: tuple = ()  # batch-1 padding budgets (pipeline.fit_buckets); () for none
+    top_mode_temperature: float | None = None  # of the top mode's risk (runs.load_calibration)
 
     def describe(self) -> str:
         c = self.checkpoint
@@ -69,6 +70,7 @@ def load_model(run: Path) -> Model:
         loaded.temperature,
         loaded.checkpoint,
         read_buckets(Path(run)),
+        loaded.top_mode_temperature,
     )
 
 
@@ -112,7 +114,7 @@ def evaluate(
         bar = tqdm(total=n, desc="predict", unit="scen", file=sys.stderr, disable=None)
         traj, scores = predict_split(model.predict, model.params, data, model.budgets, progress=bar)
         bar.close()
-        probs = probabilities(traj, scores, model.temperature, top_mode)
+        probs = probabilities(traj, scores, model.temperature, top_mode, model.top_mode_temperature)
     else:  # members as they score; the top mode is chosen among the cluster centres
         m_traj, m_probs, _ = predict_members(models, lambda c: data_for(c)[0])
         traj, probs = forecast(m_traj, m_probs, data, cluster_mode, cluster_weights, top_mode)
@@ -143,6 +145,7 @@ def evaluate(
         "skipped": skipped,
         "preset": cfg.preset,
         "softmax_temperature": models[0].temperature if not ensemble else None,
+        "top_mode_temperature": models[0].top_mode_temperature if not ensemble else None,
         "top_mode": top_mode,
         "truncation": cut,
         "metrics": score(data, traj, probs, cfg.graph.lane_radius),

@@ -4,7 +4,7 @@ checkpoints, and loading a trained model from it for inference (eval, the API).
     config.json          the full Config (one per run: another one is refused)
     edge_budgets.json    the packed-batch budgets fitted on the training split
     buckets.json         batch-1 padding budgets in a few sizes (``pipeline.fit_buckets``)
-    calibration.json     the softmax temperature and where it was fitted
+    calibration.json     the softmax and top-mode temperatures and where they were fitted
     checkpoints/, best/  orbax checkpoints (see ``checkpoints``)
     log.jsonl            one row per epoch
     environment.json     library versions, code revision and machine of each training
@@ -176,12 +176,19 @@ def train_seconds(run: Path) -> float | None:
     return float(json.loads(rows[-1])["seconds"]) if rows else None
 
 
-def write_temperature(run: Path, temperature: float, fitted_on: str, step: int) -> None:
-    """The softmax temperature of the checkpoint of ``step`` (the best one)."""
-    write_json_atomic(
-        run / CALIBRATION_FILE,
-        {"temperature": temperature, "fitted_on": fitted_on, "checkpoint_step": step},
-    )
+def write_temperature(
+    run: Path,
+    temperature: float,
+    fitted_on: str,
+    step: int,
+    top_mode_temperature: float | None = None,
+) -> None:
+    """The softmax temperature of the checkpoint of ``step`` (the best one), and the
+    temperature of the top mode's risk weights (``evaluation.fit_top_mode_temperature``)."""
+    body: dict = {"temperature": temperature, "fitted_on": fitted_on, "checkpoint_step": step}
+    if top_mode_temperature is not None:
+        body["top_mode_temperature"] = top_mode_temperature
+    write_json_atomic(run / CALIBRATION_FILE, body)
 
 
 def write_buckets(run: Path, buckets: tuple[EdgeBudgets, ...]) -> None:
@@ -202,8 +209,22 @@ def read_buckets(run: Path) -> tuple[EdgeBudgets, ...]:
 
 def load_temperature(run: Path) -> float:
     """The run's fitted softmax temperature (1 before calibration)."""
+    return load_calibration(run)[0]
+
+
+def load_calibration(run: Path) -> tuple[float, float | None]:
+    """The run's softmax temperature (1 before calibration) and its top mode's risk
+    temperature (None where it was calibrated before that was fitted: the risk is then
+    weighed by the probabilities themselves, as it was)."""
     path = run / CALIBRATION_FILE
-    return float(_read_json(path, "calibration")["temperature"]) if path.is_file() else 1.0
+    if not path.is_file():
+        return 1.0, None
+    body = _read_json(path, "calibration")
+    try:
+        top = body.get("top_mode_temperature")
+        return float(body["temperature"]), None if top is None else float(top)
+    except (AttributeError, KeyError, TypeError, ValueError) as err:
+        raise CorruptFileError(path, f"not a calibration ({err!r})") from err
 
 
 def dummy_batch(cfg: Config, budgets: EdgeBudgets) -> dict[str, np.ndarray]:
@@ -221,6 +242,7 @@ class LoadedRun:
     params: Any
     temperature: float
     checkpoint: dict  # which checkpoint: kind (best | latest), step, its metadata
+    top_mode_temperature: float | None = None  # load_calibration
 
 
 def load_trained(run: Path, init_state) -> LoadedRun:
@@ -240,7 +262,7 @@ def load_trained(run: Path, init_state) -> LoadedRun:
         like = init_state(cfg, budgets, dummy_batch(cfg, budgets))["params"]
         params = unflatten(read_params(run / PARAMS_FILE), like, run / PARAMS_FILE)
         info = {"kind": "packaged", "step": None, "meta": {}}
-        return LoadedRun(run, cfg, budgets, params, load_temperature(run), info)
+        return LoadedRun(run, cfg, budgets, params, *_with_calibration(run, info))
     latest, best = checkpoint_managers(run, writable=False)
     try:
         kind, mngr = ("best", best) if best.latest_step() is not None else ("latest", latest)
@@ -251,4 +273,10 @@ def load_trained(run: Path, init_state) -> LoadedRun:
         info = {"kind": kind, "step": int(mngr.latest_step()), "meta": dict(meta)}
     finally:  # orbax's threads must end before the interpreter does
         close(latest, best)
-    return LoadedRun(run, cfg, budgets, state["params"], load_temperature(run), info)
+    return LoadedRun(run, cfg, budgets, state["params"], *_with_calibration(run, info))
+
+
+def _with_calibration(run: Path, info: dict) -> tuple[float, dict, float | None]:
+    """LoadedRun's last three fields: temperature, checkpoint, top_mode_temperature."""
+    temperature, top = load_calibration(run)
+    return temperature, info, top

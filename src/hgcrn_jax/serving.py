@@ -86,4 +86,6 @@ def load_artifact(path: str | Path) -> Forecaster:
         inputs = schema.model_inputs(batch)
         return calls[shape_key(inputs)](p, inputs)
 
-    return Forecaster(cfg, predict, params, float(info["temperature"]), buckets)
+    top = info.get("top_mode_temperature")  # absent from artifacts written before it was fitted
+    temperatures = float(info["temperature"]), None if top is None else float(top)
+    return Forecaster(cfg, predict, params, temperatures[0], buckets, temperatures[1])

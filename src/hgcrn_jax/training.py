@@ -34,7 +34,9 @@ from hgcrn_jax.errors import InputError
 from hgcrn_jax.evaluation import (
     calibration_halves,
     fit_temperature,
+    fit_top_mode_temperature,
     predict_split,
+    probabilities,
     score,
     softmax,
 )
@@ -54,7 +56,14 @@ from hgcrn_jax.pipeline import (
     train_batches,
 )
 from hgcrn_jax.provenance import record_environment
-from hgcrn_jax.runs import BUCKETS_FILE, LOG_FILE, prepare_run, write_buckets, write_temperature
+from hgcrn_jax.runs import (
+    BUCKETS_FILE,
+    CALIBRATION_FILE,
+    LOG_FILE,
+    prepare_run,
+    write_buckets,
+    write_temperature,
+)
 from hgcrn_jax.shards import load_split
 
 FINAL_METRICS_FILE = "final_val_metrics.json"
@@ -314,22 +323,28 @@ def calibrate(
     run: Path,
     step: int,
 ) -> dict[str, Any]:
-    """Fit the softmax temperature of ``params`` (the checkpoint of ``step``) on one half
-    of validation and report metrics with T = 1 and the fitted T on the other half, so the
-    calibrated numbers are out of sample."""
+    """Fit the softmax temperature of ``params`` (the checkpoint of ``step``), and then the
+    temperature of the top mode's risk weights, on one half of validation; report metrics
+    with T = 1, with the fitted T, and with the probabilities eval gives (the top mode by
+    ``model.top_mode``) on the other half, so the calibrated numbers are out of sample."""
     traj, scores = predict_split(trainer.predict, params, val, budgets)
     fit, held = calibration_halves(len(traj))
-    temp = fit_temperature(take(val, fit), traj[fit], scores[fit])
-    write_temperature(run, temp, "val, even positions", step)
+    fit_data = take(val, fit)
+    temp = fit_temperature(fit_data, traj[fit], scores[fit])
+    top = fit_top_mode_temperature(fit_data, traj[fit], scores[fit], temp)
+    write_temperature(run, temp, "val, even positions", step, top)
     report = take(val, held)
     radius = trainer.cfg.graph.lane_radius
+    ranked = probabilities(traj[held], scores[held], temp, trainer.cfg.model.top_mode, top)
     return {
         "temperature": temp,
+        "top_mode_temperature": top,
         "checkpoint_step": step,
         "fitted_on": f"val, even positions ({len(fit)} scenarios)",
         "reported_on": f"val, odd positions ({len(held)} scenarios)",
         "uncalibrated": score(report, traj[held], softmax(scores[held]), radius),
         "calibrated": score(report, traj[held], softmax(scores[held] / temp), radius),
+        "as_eval": score(report, traj[held], ranked, radius),
     }
 
 
@@ -565,25 +580,33 @@ def _loop(cfg, trainer, state, tr, val, budgets, run, managers, writer, steps, l
     key = selection_metric(cfg)
     before = final["uncalibrated"]["model/focal"].get(key, float("nan"))
     after = final["calibrated"]["model/focal"].get(key, float("nan"))
+    one = final["uncalibrated"]["model/focal"].get("minFDE@1", float("nan"))
+    ranked = final["as_eval"]["model/focal"].get("minFDE@1", float("nan"))
     log(
         f"softmax temperature of the best checkpoint (step {best_state['step']}) fitted on "
         f"half of val: {final['temperature']:.3g} (focal {key} on the other half "
-        f"{before:.2f} -> {after:.2f})"
+        f"{before:.2f} -> {after:.2f}); top-mode temperature "
+        f"{final['top_mode_temperature']:.3g} (focal minFDE@1 {one:.2f} -> {ranked:.2f})"
     )
     return final
 
 
 def recalibrate(run: Path, data_root: Path) -> dict[str, Any]:
-    """Refit a finished run's temperature for the checkpoint it loads for inference (its
-    best), as training now does; for runs calibrated before that was so."""
+    """Refit a finished run's temperatures for the checkpoint it loads for inference (its
+    best), as training now does; for runs calibrated before that was so, or before the
+    top-mode temperature was fitted. A model folder (``package.py``) is refitted too."""
     from hgcrn_jax.runs import load_trained
 
     loaded = load_trained(run, init_state)
     val = load_split(data_root / "val", loaded.cfg.graph, loaded.cfg.graph_hash())
     trainer = Trainer(loaded.cfg, 1)
     step = loaded.checkpoint["step"]
+    packaged = step is None  # a model folder: the step its calibration already names
+    if packaged:
+        step = json.loads((Path(run) / CALIBRATION_FILE).read_text())["checkpoint_step"]
     final = calibrate(trainer, loaded.params, val, loaded.budgets, Path(run), step)
-    write_json_atomic(Path(run) / FINAL_METRICS_FILE, final)
+    if not packaged:  # a model folder holds what it ships, no metrics file
+        write_json_atomic(Path(run) / FINAL_METRICS_FILE, final)
     return final
 
 
