@@ -286,6 +286,33 @@ def test_the_temperature_fit_report_scores_both_fits(trained_run, tiny_processed
         assert 0.02 <= temp <= 50.0 and len(metrics) == 4 and all(v >= 0 for v in metrics)
 
 
+def test_the_top_mode_fit_report_is_what_eval_gives_after_and_t_top_t_before(
+    trained_run, tiny_processed, tmp_path
+):
+    """Its "after" column refits T_top as training did, so it equals eval's numbers with
+    the run's calibration; its "before" column equals eval's with T_top = T."""
+    from experiments.top_mode_fit import main as fit_main
+    from hgcrn_jax.evaluation import load_data, predict_split, probabilities, score
+    from hgcrn_jax.inference import evaluate, load_model
+
+    out = tmp_path / "top"
+    argv = ["--models", str(trained_run), "--data", str(tiny_processed), "--report", "val"]
+    assert fit_main([*argv, "--out", str(out)]) == 0
+    (row,) = json.loads(out.with_suffix(".json").read_text())
+    cal = json.loads((trained_run / "calibration.json").read_text())
+    assert row["top_mode_temperature"] == cal["top_mode_temperature"]
+    after = row["val"]["after"]["model/focal"]
+    live = evaluate(trained_run, tiny_processed / "val", log=lambda _: None)["metrics"]
+    np.testing.assert_equal(after, live["model/focal"])  # NaN where nothing is judged
+    m = load_model(trained_run)
+    data = load_data(tiny_processed / "val", m.cfg)[0]
+    traj, sc = predict_split(m.predict, m.params, data, m.budgets)
+    plain = probabilities(traj, sc, m.temperature, "expected_error")
+    np.testing.assert_equal(row["val"]["before"], score(data, traj, plain, m.cfg.graph.lane_radius))
+    md = out.with_suffix(".md").read_text()
+    assert "| val (odd scenes) |" in md and "| val |" in md
+
+
 def test_the_lane_candidate_ranks_of_hand_made_agents():
     """On the straight road: an agent that keeps its speed ends next to the lane node
     nearest its constant-velocity endpoint (rank 1); one that stops halfway needs more of
