@@ -26,8 +26,8 @@ from hgcrn_jax.fsutil import write_bytes_atomic, write_json_atomic
 from hgcrn_jax.inference import evaluate
 from hgcrn_jax.metrics import METRIC_COLUMNS, OFFROAD_DISTANCE
 from hgcrn_jax.provenance import read_environment
-from hgcrn_jax.runs import CALIBRATION_FILE, train_seconds
-from hgcrn_jax.training import recalibrate, train
+from hgcrn_jax.runs import CALIBRATION_FILE, load_calibration, train_seconds
+from hgcrn_jax.training import TOP_MODE_FITTED_ON, recalibrate, train
 
 # Each row adds one change to the row before it (or to the row it names), from the
 # paper's decoder and loss on the data as it is now to the default recipe.
@@ -104,6 +104,8 @@ STANDARD_ROW = "standard"
 ROWS[STANDARD_ROW] = ("standard", [], "the default at d=64, 3 GCM layers, 24 epochs, lr 1e-3")
 METRICS = METRIC_COLUMNS
 PAIRED = "ranked_by_probability"  # a row's runs scored again with model.top_mode=probability
+# a row's runs scored again with the top mode's risk weighed by the probabilities (T_top = T)
+PLAIN_RISK = "top_mode_risk_by_probabilities"
 TRUST = ("offroad_endpoints", "backwards_modes")
 
 
@@ -120,8 +122,10 @@ def run_one(name: str, seed: int, data: Path, runs: Path, log, real: Path | None
         res = {"row": name, "seed": seed, "train_seconds": round(train_seconds(run), 1)}
         res["environment"] = read_environment(run)  # the versions behind its numbers
         stale = True
-    else:  # calibrated before the temperature followed the best checkpoint: refit it
-        stale = "checkpoint_step" not in json.loads((run / CALIBRATION_FILE).read_text())
+    else:  # calibrated before the temperature followed the best checkpoint, or before the
+        # top-mode temperature was fitted as training fits it now: refit them
+        cal = json.loads((run / CALIBRATION_FILE).read_text())
+        stale = "checkpoint_step" not in cal or cal.get("top_mode_fitted_on") != TOP_MODE_FITTED_ON
         if stale:
             recalibrate(run, data)
     quiet = lambda _: None  # noqa: E731
@@ -131,15 +135,22 @@ def run_one(name: str, seed: int, data: Path, runs: Path, log, real: Path | None
     if real is not None and (stale or "real" not in res):
         res["real"] = evaluate(run, real, log=quiet)["metrics"]
         stale = True
+    where = {"val": data / "val", "test": data / "test", **({"real": real} if real else {})}
     if cfg.model.top_mode != "probability" and (stale or PAIRED not in res):
         # the same network with the paper's ranking: a paired before/after of the top mode
-        where = {"val": data / "val", "test": data / "test", **({"real": real} if real else {})}
         res[PAIRED] = {
             k: evaluate(run, v, log=quiet, top_mode="probability")["metrics"]
             for k, v in where.items()
         }
         stale = True
+    if cfg.model.top_mode != "probability" and (stale or PLAIN_RISK not in res):
+        # the same ranking with its risk weighed by the probabilities: T_top's before/after
+        res[PLAIN_RISK] = {
+            k: evaluate(run, v, log=quiet, plain_risk=True)["metrics"] for k, v in where.items()
+        }
+        stale = True
     if stale:
+        res["top_mode_temperature"] = load_calibration(run)[1]  # None: T_top = T
         write_json_atomic(done, res)
     return res
 
@@ -168,6 +179,10 @@ def table(results: dict[str, list[dict]], split: str) -> str:
         paired = [r[PAIRED][split] for r in rs if split in r.get(PAIRED, {})]
         if paired:
             entries.append((f"{name}, ranked by probability", "the same runs, before", paired))
+        before = [r[PLAIN_RISK][split] for r in rs if split in r.get(PLAIN_RISK, {})]
+        if before:
+            what = "the same runs, the top mode's risk weighed by the probabilities (T_top = T)"
+            entries.append((f"{name}, T_top = T", what, before))
     for name, what, rs in entries:
         if not rs:
             continue
@@ -235,6 +250,9 @@ def main(argv: list[str] | None = None) -> int:
             )
         results[name].sort(key=lambda r: r.get("seed", 0))
     measured = sorted({r["seed"] for rs in results.values() for r in rs})
+    fitted = [
+        n for n, rs in results.items() if rs and all(r.get("top_mode_temperature") for r in rs)
+    ]
     md = [
         "# Forecast quality, recipe by recipe",
         "",
@@ -251,7 +269,12 @@ def main(argv: list[str] | None = None) -> int:
         "and road_all each build on top_mode, lane_candidates on lane_goals. The default "
         f"recipe (what `make train` trains): {DEFAULT_ROW}; {STANDARD_ROW} is the standard "
         "recipe (`make standard`: the standard preset, the default recipe at d=64, 3 GCM "
-        "layers and 24 epochs).",
+        "layers and 24 epochs). The @1 columns of "
+        + (", ".join(fitted) or "no row")
+        + " weigh the top mode's risk by softmax(scores / T_top), T_top fitted on all of "
+        "val (`evaluation.fit_top_mode_temperature`; their `T_top = T` row: the same runs "
+        "weighing it by the probabilities); the other rows were scored before T_top was "
+        "fitted (T_top = T).",
         "",
     ]
     everyone = [r for rs in results.values() for r in rs]

@@ -1,10 +1,11 @@
 """Before/after of the top-mode temperature: the @1 forecast (``model.top_mode =
 expected_error``) picks the mode of least expected endpoint error, the expectation taken
 under softmax(scores / T_top). Before, T_top was the softmax temperature T fitted for the
-Brier term; now training fits T_top on the same even val scenes as T, to the top mode's
-endpoint error (``evaluation.fit_top_mode_temperature``). For each trained model this
-fits both on the even val scenes and scores the odd val scenes, test and any raw scenes
-both ways, with the probabilities eval reports.
+Brier term; now training fits T_top to the top mode's endpoint error on all of val
+(``evaluation.fit_top_mode_temperature``, ``training.calibrate``). For each trained model
+this fits both as training does (T on the even val scenes, T_top on all of val) and
+scores val (which T_top has seen), the ``--report`` split (test) and any raw scenes both
+ways, with the probabilities eval reports.
 
     python -m experiments.top_mode_fit --models src/hgcrn_jax/pretrained/standard \\
         runs/quality/standard-s1 runs/quality/standard-s2 --real ../shared/data/av2
@@ -34,7 +35,6 @@ from hgcrn_jax.inference import load_model
 from hgcrn_jax.pipeline import take
 
 COLUMNS = ("minFDE@1", "minADE@1", "brier-minFDE@6")
-HELD = "val (odd scenes)"
 
 
 def compare(model_dir: Path, data: Path, report: str, real: Path | None) -> dict:
@@ -43,10 +43,10 @@ def compare(model_dir: Path, data: Path, report: str, real: Path | None) -> dict
     radius = m.cfg.graph.lane_radius
     val = load_data(data / "val", m.cfg)[0]
     traj, sc = predict_split(m.predict, m.params, val, m.budgets)
-    fit, held = calibration_halves(len(traj))
+    fit, _ = calibration_halves(len(traj))
     t = fit_temperature(take(val, fit), traj[fit], sc[fit])
-    t_top = fit_top_mode_temperature(take(val, fit), traj[fit], sc[fit], t)
-    where = {HELD: (take(val, held), traj[held], sc[held])}
+    t_top = fit_top_mode_temperature(val, traj, sc, t)
+    where = {"val": (val, traj, sc)}
     for name, path in ((report, data / report), ("real", real)):
         if path is not None:
             d = load_data(path, m.cfg)[0]
@@ -113,9 +113,10 @@ def main(argv: list[str] | None = None) -> int:
         + f" --data {args.data}"
         + (f" --report {args.report}" if args.report != "test" else "")
         + (f" --real {args.real}" if args.real else "")
-        + "`: T and T_top fitted on the even val scenes; focal agents; the @1 columns score "
-        "the mode `expected_error` puts first, its risk weighed by softmax(scores / T_top). "
-        "The K = 6 metrics other than the Brier term do not change.",
+        + "`: T fitted on the even val scenes, T_top on all of val, as training fits them "
+        "(so the val rows have seen T_top's fit; the others have not); focal agents; the @1 "
+        "columns score the mode `expected_error` puts first, its risk weighed by "
+        "softmax(scores / T_top). The K = 6 metrics other than the Brier term do not change.",
         "",
         *table(rows),
     ]

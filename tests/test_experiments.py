@@ -309,8 +309,10 @@ def test_the_top_mode_fit_report_is_what_eval_gives_after_and_t_top_t_before(
     traj, sc = predict_split(m.predict, m.params, data, m.budgets)
     plain = probabilities(traj, sc, m.temperature, "expected_error")
     np.testing.assert_equal(row["val"]["before"], score(data, traj, plain, m.cfg.graph.lane_radius))
+    plain = evaluate(trained_run, tiny_processed / "val", log=lambda _: None, plain_risk=True)
+    np.testing.assert_equal(row["val"]["before"]["model/focal"], plain["metrics"]["model/focal"])
     md = out.with_suffix(".md").read_text()
-    assert "| val (odd scenes) |" in md and "| val |" in md
+    assert f"| {trained_run} |" in md and "| val |" in md
 
 
 def test_the_lane_candidate_ranks_of_hand_made_agents():

@@ -776,6 +776,7 @@ def test_the_temperature_is_fitted_for_the_best_checkpoint_once_finished(
 
     factor = cal["top_mode_temperature"] / cal["temperature"]
     assert np.isclose(TOP_MODE_TEMPERATURE_FACTORS, factor).any()
+    assert cal["top_mode_fitted_on"] == training.TOP_MODE_FITTED_ON
     assert final["top_mode_temperature"] == cal["top_mode_temperature"]
     assert set(final["as_eval"]) == set(final["calibrated"])
 

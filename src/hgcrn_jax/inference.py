@@ -86,10 +86,13 @@ def evaluate(
     cluster_mode: str = "endpoints",
     top_mode: str | None = None,
     cluster_weights: str = "probability",
+    plain_risk: bool = False,
 ) -> dict:
     """Score a run (or, with ``ensemble``, the self-ensemble of several runs) on a split;
     optionally write a submission and figures. Outputs are checked for writability
-    before any prediction is made. ``top_mode`` overrides the run's ``model.top_mode``."""
+    before any prediction is made. ``top_mode`` overrides the run's ``model.top_mode``;
+    ``plain_risk`` weighs its risk by the probabilities (T_top = T), as runs calibrated
+    before the top-mode temperature was fitted do."""
     if submission is not None:
         check_output_file(submission)
     if plot_dir is not None:
@@ -114,7 +117,8 @@ def evaluate(
         bar = tqdm(total=n, desc="predict", unit="scen", file=sys.stderr, disable=None)
         traj, scores = predict_split(model.predict, model.params, data, model.budgets, progress=bar)
         bar.close()
-        probs = probabilities(traj, scores, model.temperature, top_mode, model.top_mode_temperature)
+        top_t = None if plain_risk else model.top_mode_temperature
+        probs = probabilities(traj, scores, model.temperature, top_mode, top_t)
     else:  # members as they score; the top mode is chosen among the cluster centres
         m_traj, m_probs, _ = predict_members(models, lambda c: data_for(c)[0])
         traj, probs = forecast(m_traj, m_probs, data, cluster_mode, cluster_weights, top_mode)
@@ -145,7 +149,7 @@ def evaluate(
         "skipped": skipped,
         "preset": cfg.preset,
         "softmax_temperature": models[0].temperature if not ensemble else None,
-        "top_mode_temperature": models[0].top_mode_temperature if not ensemble else None,
+        "top_mode_temperature": None if ensemble or plain_risk else models[0].top_mode_temperature,
         "top_mode": top_mode,
         "truncation": cut,
         "metrics": score(data, traj, probs, cfg.graph.lane_radius),
