@@ -158,9 +158,9 @@ def fit_top_mode_temperature(
     Each mode stands for a region of endpoints, not a point, so the risk under the
     calibrated probabilities counts the chosen mode's own region as error-free and
     leans towards the most probable, extreme, mode; flatter weights (T_top > T) lean
-    towards the central one. On the standard recipe's three seeds the fitted T_top is
-    1.6-2.8x T, and the top mode's held-out error falls for scored agents on val and
-    test (``experiments/top_mode_fit.py``)."""
+    towards the central one. Fitted on all of val, T_top is 1.6-2.5x T on the standard
+    and default recipes' seeds, and every seed's test-city minFDE@1 falls
+    (``experiments/top_mode_fit.py``)."""
     _, mask = eligible({k: v[: len(forecasts)] for k, v in data.items()})
     if not mask.any():
         return float(temperature)
