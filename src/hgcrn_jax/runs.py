@@ -261,11 +261,12 @@ def load_trained(run: Path, init_state) -> LoadedRun:
         registry.check(cfg)
     except ValueError as err:
         raise CorruptFileError(run / CONFIG_FILE, f"cannot build its model ({err})") from err
+    temperature, top_mode_temperature = load_calibration(run)
     if (run / PARAMS_FILE).is_file():  # a model folder
         like = init_state(cfg, budgets, dummy_batch(cfg, budgets))["params"]
         params = unflatten(read_params(run / PARAMS_FILE), like, run / PARAMS_FILE)
         info = {"kind": "packaged", "step": None, "meta": {}}
-        return LoadedRun(run, cfg, budgets, params, *_with_calibration(run, info))
+        return LoadedRun(run, cfg, budgets, params, temperature, info, top_mode_temperature)
     latest, best = checkpoint_managers(run, writable=False)
     try:
         kind, mngr = ("best", best) if best.latest_step() is not None else ("latest", latest)
@@ -276,10 +277,4 @@ def load_trained(run: Path, init_state) -> LoadedRun:
         info = {"kind": kind, "step": int(mngr.latest_step()), "meta": dict(meta)}
     finally:  # orbax's threads must end before the interpreter does
         close(latest, best)
-    return LoadedRun(run, cfg, budgets, state["params"], *_with_calibration(run, info))
-
-
-def _with_calibration(run: Path, info: dict) -> tuple[float, dict, float | None]:
-    """LoadedRun's last three fields: temperature, checkpoint, top_mode_temperature."""
-    temperature, top = load_calibration(run)
-    return temperature, info, top
+    return LoadedRun(run, cfg, budgets, state["params"], temperature, info, top_mode_temperature)

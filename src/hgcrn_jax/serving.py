@@ -87,5 +87,5 @@ def load_artifact(path: str | Path) -> Forecaster:
         return calls[shape_key(inputs)](p, inputs)
 
     top = info.get("top_mode_temperature")  # absent from artifacts written before it was fitted
-    temperatures = float(info["temperature"]), None if top is None else float(top)
-    return Forecaster(cfg, predict, params, temperatures[0], buckets, temperatures[1])
+    top = None if top is None else float(top)
+    return Forecaster(cfg, predict, params, float(info["temperature"]), buckets, top)

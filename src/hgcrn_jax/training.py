@@ -592,7 +592,8 @@ def _loop(cfg, trainer, state, tr, val, budgets, run, managers, writer, steps, l
         f"softmax temperature of the best checkpoint (step {best_state['step']}) fitted on "
         f"half of val: {final['temperature']:.3g} (focal {key} on the other half "
         f"{before:.2f} -> {after:.2f}); top-mode temperature "
-        f"{final['top_mode_temperature']:.3g} (focal minFDE@1 {one:.2f} -> {ranked:.2f})"
+        f"{final['top_mode_temperature']:.3g} fitted on all of val (focal minFDE@1 on the "
+        f"other half: most probable mode at T = 1 {one:.2f}, as eval ranks it {ranked:.2f})"
     )
     return final
 
