@@ -74,10 +74,9 @@ def probabilities(
     weighed by softmax(scores / ``top_mode_temperature``) (by the probabilities
     themselves where None: runs calibrated before it was fitted)."""
     scores = np.asarray(scores, np.float64)
-    probs = softmax(scores / temperature)
-    if top_mode_temperature is None or top_mode_temperature == temperature:
-        return rank_top_mode(traj, probs, top_mode)
-    return rank_top_mode(traj, probs, top_mode, softmax(scores / top_mode_temperature))
+    top_t = top_mode_temperature
+    weights = None if top_t is None else softmax(scores / top_t)
+    return rank_top_mode(traj, softmax(scores / temperature), top_mode, weights)
 
 
 def predict_split(

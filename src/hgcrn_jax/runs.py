@@ -210,11 +210,6 @@ def read_buckets(run: Path) -> tuple[EdgeBudgets, ...]:
         raise CorruptFileError(path, f"not batch budgets ({err})") from err
 
 
-def load_temperature(run: Path) -> float:
-    """The run's fitted softmax temperature (1 before calibration)."""
-    return load_calibration(run)[0]
-
-
 def load_calibration(run: Path) -> tuple[float, float | None]:
     """The run's softmax temperature (1 before calibration) and its top mode's risk
     temperature (None where it was calibrated before that was fitted: the risk is then
