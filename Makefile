@@ -16,7 +16,7 @@ export PYTHONUNBUFFERED := 1
 # a faster train step; glibc before 2.35 and other C libraries ignore it
 export GLIBC_TUNABLES ?= glibc.malloc.hugetlb=1
 
-.PHONY: install data preprocess train eval test lint bench bench-preprocess clean \
+.PHONY: install data data-check preprocess train eval test lint bench bench-preprocess clean \
 	standard quality realism sweep
 
 install: $(STAMP)
@@ -35,6 +35,11 @@ ifeq ($(FORMAT),av1)
 endif
 $(DATA)/test/manifest.json: | $(STAMP)
 	$(BIN)/python -m data_prep.simulate --out $(DATA) $(SIM_ARGS)
+
+# Two simulations of the dataset in fresh processes (other hash seeds and worker counts, a
+# busy process beside the second), compared file by file; exit 1 if any file differs.
+data-check: | $(STAMP)
+	$(BIN)/python -m data_prep.check_determinism --load $(SIM_ARGS)
 
 # Padded graph shards for every split.
 preprocess: $(PROC)/$(PRESET)/test/manifest.json

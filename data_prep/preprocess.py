@@ -28,6 +28,7 @@ from data_prep.pool import exit_with_parent, worker_context
 from hgcrn_jax import schema
 from hgcrn_jax.config import Config, GraphConfig, add_config_args, config_from_args
 from hgcrn_jax.errors import InputError, MissingFileError, UserError
+from hgcrn_jax.fingerprint import checksums_fingerprint, files_fingerprint
 from hgcrn_jax.fsutil import ensure_dir, write_json_atomic
 from hgcrn_jax.graph.build import build_graph
 from hgcrn_jax.io import formats
@@ -176,6 +177,7 @@ def preprocess_split(
         return None  # other jobs of the array still work on this split
     recs = [read_record(out_dir / n) for n in names]
     manifest = summarize(recs, cfg, split_dir, names)
+    manifest["source_fingerprint"] = files_fingerprint(dirs, split_dir)
     manifest["seconds_this_run"] = round(elapsed, 2)
     manifest["scenarios_per_s_this_run"] = round(n_todo / elapsed, 2) if elapsed > 0 else None
     write_json_atomic(out_dir / MANIFEST, manifest)
@@ -197,6 +199,7 @@ def summarize(recs: list[dict], cfg: Config, split_dir: Path, names: list[str]) 
         "count": int(len(stats)),
         "shards": names,
         "checksums": {n: r["sha256"] for n, r in zip(names, recs)},
+        "fingerprint": checksums_fingerprint({n: r["sha256"] for n, r in zip(names, recs)}),
         "skipped": skipped,
         "sizes": dist,
         "truncated_scenarios": {

@@ -8,7 +8,8 @@ that train and val never see. Each run (network, seed) is recorded under
 (``run_settings``), so a rerun continues where it stopped; a run of other settings is
 simulated again, and scenario folders the split does not take are removed.
 A manifest per split records networks, seeds, SUMO version, counts, skipped runs and
-scenarios with reasons, and the map data attribution.
+scenarios with reasons, the map data attribution, and the split's content fingerprint
+(``fingerprint.files_fingerprint``: equal exactly when the scenario files are).
 """
 
 from __future__ import annotations
@@ -31,6 +32,7 @@ from tqdm import tqdm
 from data_prep.pool import exit_with_parent, worker_context
 from hgcrn_jax import sim as sim_package
 from hgcrn_jax.errors import InputError
+from hgcrn_jax.fingerprint import files_fingerprint
 from hgcrn_jax.fsutil import write_json_atomic
 from hgcrn_jax.io.av2 import list_scenario_dirs, write_scenario_dir
 from hgcrn_jax.sim.catalog import NETWORKS, SPLIT_NETWORKS, SPLIT_SEED_BASE
@@ -206,6 +208,7 @@ def make_split(
         "sim_seconds_per_run": seconds,
         "run_settings": settings,
         "window": asdict(WindowConfig(warmup_s=warmup)),
+        "fingerprint": files_fingerprint(list_scenario_dirs(split_dir), split_dir),
     }
 
 
@@ -275,8 +278,12 @@ def main(argv: list[str] | None = None) -> int:
     out = args.out
     work = out / ".work"
     t0 = time.time()
-    for name in {n for nets in SPLIT_NETWORKS.values() for n in nets}:
-        prepare_network(NETWORKS[name].path(), work / "networks" / f"{name}.net.xml")
+    splits = [s for s in ("train", "val", "test") if getattr(args, s) > 0]
+    # each split's networks once, here, where its runs read them (``simulate``), so that
+    # no two workers prepare one at the same time
+    for split in splits:
+        for name in SPLIT_NETWORKS[split]:
+            prepare_network(NETWORKS[name].path(), work / split / "networks" / f"{name}.net.xml")
     pool = (
         ProcessPoolExecutor(
             args.workers,
@@ -288,13 +295,10 @@ def main(argv: list[str] | None = None) -> int:
         else None
     )
     try:
-        for split in ("train", "val", "test"):
-            count = getattr(args, split)
-            if count <= 0:
-                continue
+        for split in splits:
             manifest = make_split(
                 split,
-                count,
+                getattr(args, split),
                 out,
                 work,
                 args.sim_seconds,

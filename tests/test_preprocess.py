@@ -56,6 +56,31 @@ def test_shards_round_trip_and_bytes_are_identical(split, tmp_path):
         np.testing.assert_array_equal(data[k][i], direct[k], err_msg=k)
 
 
+def test_shard_bytes_do_not_depend_on_the_clock(split, tmp_path, monkeypatch):
+    """A shard's bytes (and so its checksum and the split's fingerprint) are a function
+    of its arrays: zip members carry no time of writing."""
+    import time
+
+    out1, out2 = tmp_path / "p1", tmp_path / "p2"
+    m1 = prep.preprocess_split(split, out1, CFG, shard_size=2, workers=1)
+    later = time.time() + 86400.0
+    monkeypatch.setattr(time, "time", lambda: later)
+    m2 = prep.preprocess_split(split, out2, CFG, shard_size=2, workers=1)
+    assert m1["checksums"] == m2["checksums"] and m1["fingerprint"] == m2["fingerprint"]
+
+
+def test_manifest_fingerprints_its_shards_and_its_source(split, tmp_path):
+    from hgcrn_jax.fingerprint import checksums_fingerprint, files_fingerprint
+
+    m = prep.preprocess_split(split, tmp_path / "p", CFG, shard_size=2, workers=1)
+    assert m["fingerprint"] == checksums_fingerprint(m["checksums"])
+    assert m["source_fingerprint"] == files_fingerprint(av2.list_scenario_dirs(split), split)
+    # one changed scenario file changes the source fingerprint, its folder's name too
+    before = m["source_fingerprint"]
+    (split / "scene-4" / "scenario_scene-4.parquet").rename(split / "scene-4" / "x.parquet")
+    assert files_fingerprint(av2.list_scenario_dirs(split), split) != before
+
+
 def test_interrupted_run_resumes_and_only_redoes_missing_shards(split, tmp_path):
     out = tmp_path / "p"
     prep.preprocess_split(split, out, CFG, shard_size=2, workers=1)

@@ -15,7 +15,9 @@ from hgcrn_jax.hostenv import ynn_fusions_active
 from hgcrn_jax.provenance import ENVIRONMENT_FILE, read_environment, record_environment
 
 
-def test_a_trained_run_records_the_versions_it_was_trained_with(trained_run):
+def test_a_trained_run_records_the_versions_it_was_trained_with(trained_run, tiny_processed):
+    from hgcrn_jax.shards import read_manifest
+
     entries = read_environment(trained_run)
     assert len(entries) == 1
     e = entries[0]
@@ -26,6 +28,15 @@ def test_a_trained_run_records_the_versions_it_was_trained_with(trained_run):
     assert e["glibc_tunables"] == os.environ.get("GLIBC_TUNABLES")  # the allocator's settings
     assert e["xla_flags"] == os.environ.get("XLA_FLAGS")
     assert e["ynn_fusions"] is ynn_fusions_active()  # what this process compiles with
+    # the content fingerprints of the data it trained on, as the manifests give them
+    for split in ("train", "val"):
+        m = read_manifest(tiny_processed / split)
+        assert e["data"][split] == {
+            "fingerprint": m["fingerprint"],
+            "source_fingerprint": m["source_fingerprint"],
+        }
+        assert len(m["fingerprint"]) == len(m["source_fingerprint"]) == 64
+    assert e["data"]["train"] != e["data"]["val"]
 
 
 def test_each_invocation_adds_an_entry_and_a_broken_record_is_refused(tmp_path):

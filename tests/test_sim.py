@@ -339,3 +339,30 @@ def test_focal_mining_prefers_turns_junctions_and_lane_changes():
     )
     assert score[1] > score[0] + 1.5
     assert parts["turn"][1] == 1.0 and parts["junction"][1] == 1.0 and parts["turn"][0] == 0.0
+
+
+@pytest.mark.slow
+def test_the_dataset_is_the_same_whatever_the_hash_seed_workers_and_load(sumo_available, tmp_path):
+    """Two simulations of one small configuration in separate processes, with other hash
+    seeds, worker counts and a busy process beside the second: every file is the same, and
+    so are the manifests' fingerprints (which change with any scenario file)."""
+    from data_prep import check_determinism as dc
+
+    sim_args = ["--train", "4", "--val", "0", "--test", "0"]
+    sim_args += ["--sim-seconds", "25", "--warmup-seconds", "40"]
+    copies = (dc.Copy(hash_seed=1, workers=2), dc.Copy(hash_seed=2, workers=1, load=True))
+    differ, prints = dc.check(tmp_path, sim_args, copies, log=lambda _: None)
+    assert differ == []
+    assert prints["copy1"] == prints["copy2"] and prints["copy1"]["train"]
+    assert set(prints["copy1"]) == {"train"}  # no empty val/test split was written
+    # the fingerprint sees one changed byte of one scenario file
+    victim = next((tmp_path / "copy2" / "train").glob("*/scenario_*.parquet"))
+    victim.write_bytes(victim.read_bytes()[:-1] + b"\0")
+    from hgcrn_jax.fingerprint import files_fingerprint
+    from hgcrn_jax.io.av2 import list_scenario_dirs
+
+    split = tmp_path / "copy2" / "train"
+    assert files_fingerprint(list_scenario_dirs(split), split) != prints["copy1"]["train"]
+    assert dc.compare(tmp_path / "copy1", tmp_path / "copy2") == [
+        str(victim.relative_to(tmp_path / "copy2"))
+    ]

@@ -2,7 +2,7 @@
 and the machine, recorded once per training invocation (a resumed run may have been
 continued under other versions, and a table built from it should say so).
 
-    environment.json     [{"started": ..., "packages": {...}, "git": ..., ...}, ...]
+    environment.json     [{"started": ..., "packages": {...}, "git": ..., "data": ...}, ...]
 """
 
 from __future__ import annotations
@@ -108,8 +108,12 @@ def read_environment(run: Path) -> list[dict[str, Any]]:
     return entries
 
 
-def record_environment(run: Path) -> dict[str, Any]:
-    """Append this invocation's environment to ``run``'s record and return it."""
+def record_environment(run: Path, data: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Append this invocation's environment to ``run``'s record and return it; ``data``:
+    the content fingerprints of the splits it trains on (``shards.split_fingerprints``),
+    so that two runs on different data show it at once."""
     entry = environment()
+    if data is not None:
+        entry["data"] = data
     write_json_atomic(run / ENVIRONMENT_FILE, [*read_environment(run), entry])
     return entry

@@ -34,7 +34,8 @@ def record_path(shard: Path) -> Path:
 
 
 def write_shard(path: Path, rows: list[dict[str, np.ndarray]], cfg: GraphConfig) -> str:
-    """Stack ``rows`` (each one scenario), write them atomically; return the sha256."""
+    """Stack ``rows`` (each one scenario), write them atomically; return the sha256 (the
+    same for the same rows: zip members carry the zip format's fixed default time)."""
     arrays = schema.stack(rows, cfg)
     with atomic_path(path) as tmp:
         with open(tmp, "wb") as fh:
@@ -111,6 +112,14 @@ def read_manifest(split_dir: Path) -> dict:
         return json.loads(path.read_text())
     except ValueError as err:
         raise CorruptFileError(path, f"manifest is not valid JSON ({err})") from err
+
+
+def split_fingerprints(split_dir: Path) -> dict[str, str | None]:
+    """The content fingerprints a processed split's manifest records: of its shards
+    (``fingerprint``) and of the scenario files they were built from
+    (``source_fingerprint``); None where a manifest from before them lacks one."""
+    manifest = read_manifest(split_dir)
+    return {k: manifest.get(k) for k in ("fingerprint", "source_fingerprint")}
 
 
 def check_manifest(manifest: dict, cfg: GraphConfig, graph_hash: str, source: str) -> None:

@@ -64,7 +64,7 @@ from hgcrn_jax.runs import (
     write_buckets,
     write_temperature,
 )
-from hgcrn_jax.shards import load_split
+from hgcrn_jax.shards import load_split, split_fingerprints
 
 FINAL_METRICS_FILE = "final_val_metrics.json"
 LOG_EVERY = 20  # steps between reads of the loss from the device (no sync per step)
@@ -456,7 +456,8 @@ def train(
         budgets = prepare_run(run, cfg, fit)
         if not (run / BUCKETS_FILE).is_file():  # batch-1 inference shapes, fitted once
             write_buckets(run, fit_buckets(fit_sample()))
-        record_environment(run)  # the versions this invocation trains with
+        # the versions this invocation trains with, and the data it trains on
+        record_environment(run, {s: split_fingerprints(data_root / s) for s in ("train", "val")})
     distributed.barrier("run directory prepared")
     if not primary:
         budgets = prepare_run(run, cfg, fit)

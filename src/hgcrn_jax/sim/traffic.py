@@ -181,9 +181,16 @@ def sumo_version() -> str:
     return version("eclipse-sumo")
 
 
+# What the tools' output may depend on besides their arguments, pinned: the hash seed of
+# SUMO's Python tools (randomTrips, sumolib: the iteration order of their sets of strings
+# is otherwise drawn per process).
+TOOL_ENV = {"PYTHONHASHSEED": "0"}
+
+
 def _run(cmd: list[str], log: Path) -> None:
+    env = {**os.environ, **TOOL_ENV}
     with open(log, "ab") as fh:
-        res = subprocess.run(cmd, stdout=fh, stderr=subprocess.STDOUT, check=False)
+        res = subprocess.run(cmd, stdout=fh, stderr=subprocess.STDOUT, check=False, env=env)
     if res.returncode != 0:
         tail = log.read_text(errors="replace")[-2000:]
         raise RuntimeError(
@@ -282,6 +289,10 @@ def make_demand(net: Path, work: Path, demand: Demand, seed: int, end: float) ->
             "--min-distance",
             str(demand.min_distance if name != "pedestrian" else 100.0),
             "--validate",
+            # duarouter's routing threads: randomTrips takes half of os.cpu_count(), so
+            # the validation would run otherwise on another machine than on this one
+            "--threads",
+            "1",
         ]
         if name == "pedestrian":
             cmd += ["--pedestrians", "--trip-attributes", f'type="{name}"']
