@@ -89,3 +89,56 @@ def test_what_is_not_an_artifact_is_refused(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "run directory does not exist" in err and err.count("\n") == 1
     assert not out.exists()
+
+
+def test_an_artifact_runs_no_code_of_the_run_it_came_from(
+    trained_run, av2_sample_dir, tmp_path, monkeypatch
+):
+    """A run whose config names a plugin file and a module exports (trusted, by the user
+    who exports it); loading and running the artifact imports neither, even where both
+    could be found."""
+    import os
+    import shutil
+
+    run = tmp_path / "run"
+    shutil.copytree(trained_run, run)
+    cfg = json.loads((run / "config.json").read_text())
+    cfg["plugins"] = ["parts.py", "hgcrn_test_artifact_module"]
+    (run / "config.json").write_text(json.dumps(cfg))
+    ran_file, ran_module = tmp_path / "file-ran", tmp_path / "module-ran"
+    code = "from pathlib import Path\nPath({!r}).write_text('ran')\n"
+    (run / "plugins").mkdir()
+    (run / "plugins" / "parts.py").write_text(code.format(str(ran_file)))
+    mods = tmp_path / "mods"
+    mods.mkdir()
+    (mods / "hgcrn_test_artifact_module.py").write_text(code.format(str(ran_module)))
+    monkeypatch.syspath_prepend(str(mods))
+    art = tmp_path / "model.hgcrn"
+    argv = ["--checkpoint", str(run), "--out", str(art), "--platforms", "cpu"]
+    try:
+        assert (
+            export_main([*argv, "--trust-plugins", "--plugin", "hgcrn_test_artifact_module"]) == 0
+        )
+    finally:
+        sys.modules.pop("hgcrn_test_artifact_module", None)
+    assert ran_file.exists() and ran_module.exists()  # the export trusted them
+    with zipfile.ZipFile(art) as z:
+        assert json.loads(z.read("config.json"))["plugins"] == cfg["plugins"]
+    ran_file.unlink()
+    ran_module.unlink()
+    env = {
+        **os.environ,
+        "PYTHONPATH": os.pathsep.join([str(mods), os.environ.get("PYTHONPATH", "")]),
+    }
+    load = "import sys\nfrom hgcrn_jax.serving import load_artifact\n"
+    load += "print(len(load_artifact(sys.argv[1]).forecast(sys.argv[2])))"
+    proc = subprocess.run(
+        [sys.executable, "-c", load, str(art.resolve()), str(av2_sample_dir.resolve())],
+        capture_output=True,
+        text=True,
+        env=env,
+        cwd=run / "plugins",  # where the file would be found
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert int(proc.stdout.split()[-1]) >= 1
+    assert not ran_file.exists() and not ran_module.exists()

@@ -8,6 +8,7 @@ traj, prob = out[focal_track_id]            # (K, 60, 2) city frame, (K,) summin
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -32,10 +33,16 @@ class Forecaster:
     top_mode_temperature: float | None = None  # weighs the top mode's expected error
 
     @staticmethod
-    def from_run(run: str | Path) -> Forecaster:
+    def from_run(
+        run: str | Path, trust_plugins: bool = False, plugins: Sequence[str] = ()
+    ) -> Forecaster:
+        """A trained run or model folder. A folder whose model has parts of its own
+        (plugins) is refused (UntrustedCodeError) unless ``trust_plugins`` lets its
+        copies of the plugin files run; ``plugins`` are files or modules of yours to
+        import first (a module the folder names is imported only from here)."""
         from hgcrn_jax.inference import load_model
 
-        m = load_model(Path(run))
+        m = load_model(Path(run), trust_plugins, plugins)
         return Forecaster(
             m.cfg, m.predict, m.params, m.temperature, m.buckets, m.top_mode_temperature
         )
@@ -79,6 +86,8 @@ class Forecaster:
         return {str(arrays["agent_track_id"][i]): (city[i], prob[i]) for i in np.nonzero(keep)[0]}
 
 
-def forecast(run: str | Path, scenario_dir: str | Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-    """One-call form of ``Forecaster.from_run(run).forecast(scenario_dir)``."""
-    return Forecaster.from_run(run).forecast(scenario_dir)
+def forecast(
+    run: str | Path, scenario_dir: str | Path, trust_plugins: bool = False
+) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """One-call form of ``Forecaster.from_run(run, trust_plugins).forecast(scenario_dir)``."""
+    return Forecaster.from_run(run, trust_plugins).forecast(scenario_dir)

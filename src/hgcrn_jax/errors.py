@@ -46,3 +46,8 @@ class UnknownObjectTypeError(InputError):
 
 class SchemaMismatchError(InputError):
     """Preprocessed arrays or a checkpoint from another schema version or preset."""
+
+
+class UntrustedCodeError(InputError):
+    """A run or model folder would run code of its own (its plugins) that the user has not
+    trusted (``--trust-plugins``, ``trust_plugins=True``)."""

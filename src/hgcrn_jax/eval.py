@@ -21,7 +21,7 @@ from pathlib import Path
 
 from hgcrn_jax import pretrained
 from hgcrn_jax.checkpoints import quiet_checkpoint_logs
-from hgcrn_jax.config import CHOICES
+from hgcrn_jax.config import CHOICES, add_trust_args
 from hgcrn_jax.ensemble import WEIGHTS
 from hgcrn_jax.errors import MissingFileError, UserError
 from hgcrn_jax.fsutil import check_output_file, ensure_dir, write_json_atomic
@@ -126,6 +126,7 @@ def main(argv: list[str] | None = None) -> int:
         help="write a PNG per scenario (lanes, histories, forecasts) here",
     )
     ap.add_argument("--max-plots", type=int, default=10, help="at most this many figures (10)")
+    add_trust_args(ap)
     args = ap.parse_args(argv)
     try:
         data = args.data / args.split if args.split else args.data
@@ -158,6 +159,8 @@ def main(argv: list[str] | None = None) -> int:
             cluster_mode=args.cluster,
             top_mode=args.top_mode,
             cluster_weights=args.cluster_weights,
+            trust_plugins=args.trust_plugins,
+            plugins=tuple(args.plugins),
         )
         write_json_atomic(out, res)
     except UserError as err:

@@ -33,6 +33,7 @@ import numpy as np
 
 from hgcrn_jax import schema
 from hgcrn_jax.checkpoints import quiet_checkpoint_logs
+from hgcrn_jax.config import add_trust_args
 from hgcrn_jax.errors import MissingFileError, UserError
 from hgcrn_jax.fsutil import check_output_file, write_bytes_atomic
 from hgcrn_jax.pipeline import full_budgets
@@ -42,9 +43,16 @@ from hgcrn_jax.serving import ARTIFACT_VERSION, FILES, PROGRAM, single_scene_inp
 PLATFORMS = ("cpu", "cuda")
 
 
-def export(run: Path, out: Path, platforms: tuple[str, ...] = PLATFORMS) -> dict:
+def export(
+    run: Path,
+    out: Path,
+    platforms: tuple[str, ...] = PLATFORMS,
+    trust_plugins: bool = False,
+    plugins: tuple[str, ...] = (),
+) -> dict:
     """Write the artifact of ``run``'s best checkpoint (or model folder) to ``out``;
-    returns its artifact.json."""
+    returns its artifact.json. The run's plugins run only with ``trust_plugins``
+    (``runs.load_run_plugins``); the artifact itself runs no code of the run's."""
     from hgcrn_jax.inference import load_model
     from hgcrn_jax.model.hgcrn import HGCRN
     from hgcrn_jax.model.precision import forward
@@ -52,7 +60,7 @@ def export(run: Path, out: Path, platforms: tuple[str, ...] = PLATFORMS) -> dict
     if not Path(run).is_dir():
         raise MissingFileError(run, "run directory does not exist")
     check_output_file(out)
-    m = load_model(Path(run))
+    m = load_model(Path(run), trust_plugins, plugins)
     apply = forward(HGCRN(m.cfg.model, m.cfg.graph), m.cfg.model.dtype)
     flat = flatten(m.params)
     treedef = jax.tree.structure(m.params)
@@ -103,9 +111,16 @@ def main(argv: list[str] | None = None) -> int:
         default=list(PLATFORMS),
         help=f"platforms to lower for ({' '.join(PLATFORMS)})",
     )
+    add_trust_args(ap)
     args = ap.parse_args(argv)
     try:
-        info = export(args.checkpoint, args.out, tuple(args.platforms))
+        info = export(
+            args.checkpoint,
+            args.out,
+            tuple(args.platforms),
+            args.trust_plugins,
+            tuple(args.plugins),
+        )
     except UserError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

@@ -5,6 +5,7 @@ eval CLI and the Python API."""
 from __future__ import annotations
 
 import sys
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -58,9 +59,10 @@ class Model:
         return f"the {c['kind']} checkpoint, step {c['step']}{score_txt}"
 
 
-def load_model(run: Path) -> Model:
-    """The run's best checkpoint (its latest where none was saved), ready to predict."""
-    loaded = load_trained(Path(run), init_state)
+def load_model(run: Path, trust_plugins: bool = False, plugins: Sequence[str] = ()) -> Model:
+    """The run's best checkpoint (its latest where none was saved), ready to predict. Its
+    plugins are imported only with ``trust_plugins`` (``runs.load_run_plugins``)."""
+    loaded = load_trained(Path(run), init_state, trust_plugins, plugins)
     trainer = Trainer(loaded.cfg, 1)
     return Model(
         loaded.cfg,
@@ -87,18 +89,21 @@ def evaluate(
     top_mode: str | None = None,
     cluster_weights: str = "probability",
     plain_risk: bool = False,
+    trust_plugins: bool = False,
+    plugins: Sequence[str] = (),
 ) -> dict:
     """Score a run (or, with ``ensemble``, the self-ensemble of several runs) on a split;
     optionally write a submission and figures. Outputs are checked for writability
     before any prediction is made. ``top_mode`` overrides the run's ``model.top_mode``;
     ``plain_risk`` weighs its risk by the probabilities (T_top = T), as runs calibrated
-    before the top-mode temperature was fitted do."""
+    before the top-mode temperature was fitted do. ``trust_plugins`` and ``plugins``:
+    ``load_model``."""
     if submission is not None:
         check_output_file(submission)
     if plot_dir is not None:
         ensure_dir(plot_dir)
     runs = members(ensemble) if ensemble else [run]
-    models = [load_model(r) for r in runs]
+    models = [load_model(r, trust_plugins, plugins) for r in runs]
     for r, m in zip(runs, models):
         log(f"loaded {m.describe()} of {r}")
     cache: dict[str, tuple] = {}

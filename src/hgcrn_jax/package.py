@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from hgcrn_jax.checkpoints import quiet_checkpoint_logs
+from hgcrn_jax.config import add_trust_args
 from hgcrn_jax.errors import OutputError, UserError
 from hgcrn_jax.fsutil import ensure_dir, write_bytes_atomic, write_json_atomic
 from hgcrn_jax.provenance import ENVIRONMENT_FILE
@@ -34,11 +35,15 @@ from hgcrn_jax.runs import (
 INFO_FILE = "model.json"
 
 
-def package(run: Path, out: Path) -> Path:
-    """Write the model folder of ``run`` (its best checkpoint) to ``out``."""
+def package(
+    run: Path, out: Path, trust_plugins: bool = False, plugins: tuple[str, ...] = ()
+) -> Path:
+    """Write the model folder of ``run`` (its best checkpoint) to ``out``. The run's
+    plugins run only with ``trust_plugins`` (``runs.load_run_plugins``); the folder keeps
+    their copies, which whoever opens it must trust in turn."""
     from hgcrn_jax.inference import load_model
 
-    model = load_model(run)
+    model = load_model(run, trust_plugins, plugins)
     ensure_dir(out.parent)
     # the folder is built beside ``out`` and swapped in whole: no half-written model, and
     # nothing of an older model left in it
@@ -90,9 +95,10 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--run", type=Path, required=True, help="a training run directory")
     ap.add_argument("--out", type=Path, required=True, help="the model folder to write")
+    add_trust_args(ap)
     args = ap.parse_args(argv)
     try:
-        out = package(args.run, args.out)
+        out = package(args.run, args.out, args.trust_plugins, tuple(args.plugins))
     except UserError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

@@ -17,7 +17,8 @@ A model folder (``package.py``) holds the same JSON files and, instead of checkp
 from __future__ import annotations
 
 import json
-from collections.abc import Callable
+import sys
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -29,8 +30,13 @@ import orbax.checkpoint as ocp
 from hgcrn_jax import schema
 from hgcrn_jax.checkpoints import checkpoint_managers, close, restore
 from hgcrn_jax.config import Config
-from hgcrn_jax.errors import CorruptFileError, MissingFileError, SchemaMismatchError
-from hgcrn_jax.fsutil import ensure_dir, write_bytes_atomic, write_json_atomic
+from hgcrn_jax.errors import (
+    CorruptFileError,
+    MissingFileError,
+    SchemaMismatchError,
+    UntrustedCodeError,
+)
+from hgcrn_jax.fsutil import ensure_dir, sha256, write_bytes_atomic, write_json_atomic
 from hgcrn_jax.model import registry
 from hgcrn_jax.pipeline import EdgeBudgets, pack
 
@@ -157,15 +163,55 @@ def check_plugins(run: Path, cfg: Config) -> None:
                 )
 
 
-def load_run_plugins(run: Path, cfg: Config) -> None:
-    """Import the parts the run was built with: its copies of plugin files, and plugin
-    modules by name."""
-    files = [str(run / PLUGIN_DIR / Path(p).name) for p in cfg.plugins if p.endswith(".py")]
-    mods = [p for p in cfg.plugins if not p.endswith(".py")]
+def load_run_plugins(
+    run: Path, cfg: Config, trust: bool = False, given: Sequence[str] = ()
+) -> None:
+    """Import the parts the run was built with. Opening a folder runs none of its code
+    unless the user says so: its copies of plugin files are imported only with ``trust``
+    (``--trust-plugins``), or are stood in for by a file the user gives (``given``,
+    ``--plugin FILE``) with the same sha256; a module its config names is never imported
+    from the config, only when the user gives it too (or has imported it already)."""
+    if not all(isinstance(p, str) for p in cfg.plugins):
+        raise CorruptFileError(run / CONFIG_FILE, f"plugins is not a list of names: {cfg.plugins}")
+    files = [run / PLUGIN_DIR / Path(p).name for p in cfg.plugins if p.endswith(".py")]
+    modules = {p for p in cfg.plugins if not p.endswith(".py")}
+    for p in given:
+        if p.endswith(".py") and not Path(p).is_file():
+            raise MissingFileError(p, "plugin file not found")
+    for f in files:
+        if not f.is_file():
+            raise MissingFileError(f, "cannot load the run's plugins (plugin file not found)")
+    yours = {sha256(p) for p in given if p.endswith(".py")}
+    kept = [f for f in files if sha256(f) not in yours]  # a file of yours stands in
+    refused = []
+    if kept and not trust:
+        listed = ", ".join(f"{PLUGIN_DIR}/{_shown(f.name)} (sha256 {sha256(f)})" for f in kept)
+        refused.append(
+            f"opening it would run the code it holds: {listed}; read it, then pass "
+            "--trust-plugins (trust_plugins=True in the API), or --plugin FILE with your "
+            "own copy"
+        )
+    if unnamed := sorted(modules - set(given) - set(sys.modules)):
+        refused.append(
+            f"its config names plugin modules ({', '.join(map(_shown, unnamed))}), which are "
+            "imported only when you name them: --plugin MODULE (plugins=[...] in the API)"
+        )
+    if refused:
+        raise UntrustedCodeError(run, "; ".join(refused))
+    for p in given:
+        try:
+            registry.load_plugins([p])
+        except ImportError as err:
+            raise MissingFileError(p, f"cannot import the plugin ({err})") from err
     try:
-        registry.load_plugins([*files, *mods])
+        registry.load_plugins(map(str, kept))
     except (FileNotFoundError, ImportError) as err:
         raise MissingFileError(run / PLUGIN_DIR, f"cannot load the run's plugins ({err})") from err
+
+
+def _shown(name: str) -> str:
+    """A name from a folder's config as one printable word."""
+    return name if name.isprintable() and " " not in name else repr(name)
 
 
 def train_seconds(run: Path) -> float | None:
@@ -243,15 +289,18 @@ class LoadedRun:
     top_mode_temperature: float | None = None  # load_calibration
 
 
-def load_trained(run: Path, init_state) -> LoadedRun:
+def load_trained(
+    run: Path, init_state, trust_plugins: bool = False, plugins: Sequence[str] = ()
+) -> LoadedRun:
     """Restore the best checkpoint of ``run`` (the latest where no best was saved).
     ``init_state(cfg, budgets, batch) -> state`` builds the training-state structure the
-    checkpoint is restored into."""
+    checkpoint is restored into. The run's plugins are imported only with
+    ``trust_plugins``; ``plugins`` are the user's own (``load_run_plugins``)."""
     run = Path(run)
     if not run.is_dir():
         raise MissingFileError(run, "run directory does not exist")
     cfg, budgets = load_run_config(run)
-    load_run_plugins(run, cfg)
+    load_run_plugins(run, cfg, trust_plugins, plugins)
     try:
         registry.check(cfg)
     except ValueError as err:

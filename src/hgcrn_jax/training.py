@@ -598,13 +598,15 @@ def _loop(cfg, trainer, state, tr, val, budgets, run, managers, writer, steps, l
     return final
 
 
-def recalibrate(run: Path, data_root: Path) -> dict[str, Any]:
+def recalibrate(
+    run: Path, data_root: Path, trust_plugins: bool = False, plugins: tuple[str, ...] = ()
+) -> dict[str, Any]:
     """Refit a finished run's temperatures for the checkpoint it loads for inference (its
     best), as training now does; for runs calibrated before that was so, or before the
     top-mode temperature was fitted. A model folder (``package.py``) is refitted too."""
     from hgcrn_jax.runs import load_trained
 
-    loaded = load_trained(run, init_state)
+    loaded = load_trained(run, init_state, trust_plugins, plugins)
     val = load_split(data_root / "val", loaded.cfg.graph, loaded.cfg.graph_hash())
     trainer = Trainer(loaded.cfg, 1)
     step = loaded.checkpoint["step"]

@@ -14,8 +14,11 @@ own, in a file of your own, plugs in without editing this package:
 
     python -m hgcrn_jax.train --plugin my_parts.py --set model.conv=scaled ...
 
-The run directory's config records the parts and the plugin files, so eval, the API and
-exported models rebuild exactly the model that was trained (``load_plugins``).
+The run directory's config records the parts and keeps copies of the plugin files, so
+eval, the API and exported models rebuild exactly the model that was trained; since those
+copies are code, opening a folder imports them only when the user trusts it
+(``--trust-plugins``; ``runs.load_run_plugins``), and a module the config names only when
+the user names it too.
 
 Parts and the interface each must have:
 - ``conv``: a Flax module class ``(hidden, norm=...)`` whose instance maps
