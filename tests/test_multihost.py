@@ -200,3 +200,181 @@ def test_every_process_takes_the_same_steps_over_its_own_shards(tiny_processed, 
     np.testing.assert_array_equal(
         parts[0].fit_sample()["scenario_id"], parts[1].fit_sample()["scenario_id"]
     )
+
+
+def _listening(port: int) -> set[str]:
+    """The local addresses listening on TCP ``port`` (/proc/net/tcp and tcp6; an IPv6
+    socket's IPv4-mapped address as the IPv4 one)."""
+    import ipaddress
+
+    out = set()
+    for name in ("tcp", "tcp6"):
+        path = Path("/proc/net") / name
+        for line in path.read_text().splitlines()[1:] if path.exists() else []:
+            fields = line.split()
+            ip, p = fields[1].split(":")
+            if fields[3] == "0A" and int(p, 16) == port:  # 0A: LISTEN
+                raw = bytes.fromhex(ip)  # 32-bit words in host (little-endian) order
+                addr = ipaddress.ip_address(
+                    b"".join(raw[i : i + 4][::-1] for i in range(0, len(raw), 4))
+                )
+                out.add(str(getattr(addr, "ipv4_mapped", None) or addr))
+    return out
+
+
+def test_the_coordinator_binds_to_the_address_given(monkeypatch):
+    from hgcrn_jax import distributed
+
+    calls = []
+    monkeypatch.setattr(jax.distributed, "initialize", lambda *a, **k: calls.append((a, k)))
+    monkeypatch.setattr(jax.config, "update", lambda *a: None)  # no gloo in this process
+    monkeypatch.setattr(distributed, "_STATE", {"joined": False, "lost": False})
+    distributed.initialize(Cluster("127.0.0.1:1234", 2, 0))
+    assert calls[-1] == (("127.0.0.1:1234",), calls[-1][1])
+    assert calls[-1][1]["coordinator_bind_address"] == "127.0.0.1:1234"
+    # JAX's own variable binds it elsewhere
+    env = {"JAX_COORDINATOR_BIND_ADDRESS": "10.0.0.1:1"}
+    distributed.initialize(Cluster.from_args("h0:1", 2, 1, env=env))
+    assert calls[-1][1]["coordinator_bind_address"] == "10.0.0.1:1"
+    # auto: the address JAX detects (here a SLURM job's first node) is the one bound
+    for k in ("KUBERNETES_SERVICE_HOST", "OMPI_MCA_orte_hnp_uri", "JAX_COORDINATOR_PORT"):
+        monkeypatch.delenv(k, raising=False)
+    slurm = {"SLURM_JOB_ID": "4096", "SLURM_STEP_NODELIST": "node[001-004]", "SLURM_NTASKS": "4"}
+    for k, v in {**slurm, "SLURM_PROCID": "2", "SLURM_LOCALID": "0"}.items():
+        monkeypatch.setenv(k, v)
+    distributed.initialize(Cluster("auto"))
+    (address,), kw = calls[-1]
+    assert address == kw["coordinator_bind_address"] == "node001:61440"
+    assert (kw["num_processes"], kw["process_id"]) == (4, 2)
+
+
+@pytest.mark.skipif(not Path("/proc/net/tcp").exists(), reason="reads /proc/net/tcp")
+def test_the_coordinator_listens_on_loopback_only(tmp_path):
+    """Process 0 of a job whose others never come: while it waits, its coordinator port
+    listens on 127.0.0.1, not on every interface."""
+    import time
+
+    port = _free_port()
+    code = (
+        "from hgcrn_jax import distributed\n"
+        f"distributed.initialize(distributed.Cluster('127.0.0.1:{port}', 2, 0))\n"
+    )
+    env = {k: v for k, v in os.environ.items() if not k.startswith("JAX_")}
+    proc = subprocess.Popen([sys.executable, "-c", code], env=env, stderr=subprocess.DEVNULL)
+    try:
+        for _ in range(600):
+            if (seen := _listening(port)) or proc.poll() is not None:
+                break
+            time.sleep(0.1)
+    finally:
+        proc.kill()
+        proc.wait()
+    assert seen == {"127.0.0.1"}  # JAX's default is :: (every interface)
+
+
+LOSER = """
+import os, sys
+from hgcrn_jax import distributed
+from hgcrn_jax import train as cli
+
+port, me, gone, data = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), sys.argv[4]
+
+
+def steps(cfg, data_root, run, log=print, stop_after=0):  # a collective each step
+    for i in range(100):
+        if me == gone and i == 2:
+            os._exit(0)  # killed: no goodbye to the job
+        distributed.barrier(f"step{i}")
+    return {}
+
+
+cli.train = steps
+argv = ["--data", data, "--run-dir", os.path.join(data, "run"), "--coordinator",
+        f"127.0.0.1:{port}", "--num-processes", "2", "--process-id", str(me)]
+distributed.end(cli.main(argv))
+"""
+
+
+@pytest.mark.parametrize("gone", [1, 0])
+def test_a_lost_process_ends_the_others_with_one_line(tmp_path, gone):
+    """A process of a two-process job is killed between collectives (process 0: the
+    coordinator itself): the other says so in one line naming itself and exits 2 at once,
+    not with JAX's raw error and its shutdown's fatal abort minutes later."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith("JAX_")}
+    env = {**env, "XLA_FLAGS": "--xla_force_host_platform_device_count=1"}
+    port, other = str(_free_port()), 1 - gone
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-c", LOSER, port, str(i), str(gone), str(tmp_path)],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            env=env,
+        )
+        for i in (0, 1)
+    ]
+    try:
+        outs = [p.communicate(timeout=90) for p in procs]
+    finally:
+        for p in procs:
+            p.kill()
+    assert procs[gone].returncode == 0
+    err = outs[other][1]
+    assert procs[other].returncode == 2, err[-3000:]
+    lines = [x for x in err.splitlines() if x.startswith("error:")]
+    assert len(lines) == 1 and lines[0].startswith(f"error: process {other} of 2: the job lost ")
+    assert "Traceback" not in err and "Check failure" not in err
+
+
+def test_runtime_errors_of_a_job_become_one_line_naming_the_processes(
+    tmp_path, monkeypatch, capsys
+):
+    """What the runtime raises when a peer stops (its heartbeats, here raised by hand: a
+    real one takes JAX's 100 s heartbeat timeout), and when a process cannot join."""
+    from hgcrn_jax import distributed
+    from hgcrn_jax import train as cli
+
+    monkeypatch.setattr(distributed, "_STATE", {"joined": False, "lost": False})
+    monkeypatch.setattr(jax.config, "update", lambda *a: None)
+    monkeypatch.setattr(jax.distributed, "initialize", lambda *a, **k: None)
+    monkeypatch.setattr(jax, "process_count", lambda: 3)
+    argv = ["--data", str(tmp_path), "--run-dir", str(tmp_path / "run")]
+    argv += ["--coordinator", "127.0.0.1:1", "--num-processes", "3", "--process-id", "0"]
+    heartbeats = (
+        "UNAVAILABLE: The following tasks are unhealthy (stopped sending heartbeats):\n"
+        "/job:jax_worker/replica:0/task:2\nThe tasks have crashed."
+    )
+
+    def fails(err):
+        def train(*a, **k):
+            raise err
+
+        return train
+
+    monkeypatch.setattr(cli, "train", fails(jax.errors.JaxRuntimeError(heartbeats)))
+    assert cli.main(argv) == 2
+    err = capsys.readouterr().err
+    assert err == (
+        "error: process 0 of 3: the job lost process 2: UNAVAILABLE: The following tasks "
+        "are unhealthy (stopped sending heartbeats):\n"
+    )
+    assert distributed._STATE["lost"]  # end() exits without JAX's shutdown
+    # a runtime error that is not a lost process stays what it is
+    oom = jax.errors.JaxRuntimeError("RESOURCE_EXHAUSTED: Out of memory")
+    monkeypatch.setattr(cli, "train", fails(oom))
+    with pytest.raises(jax.errors.JaxRuntimeError, match="Out of memory"):
+        cli.main(argv)
+    # a process that cannot join: one line naming it
+    monkeypatch.setattr(distributed, "_STATE", {"joined": False, "lost": False})
+    timeout = jax.errors.JaxRuntimeError("DEADLINE_EXCEEDED: Barrier timed out.\nmore")
+
+    def cannot_join(*a, **k):
+        raise timeout
+
+    monkeypatch.setattr(jax.distributed, "initialize", cannot_join)
+    assert cli.main([*argv[:-1], "1"]) == 2
+    assert capsys.readouterr().err == (
+        "error: --coordinator: 127.0.0.1:1: process 1 of 3 could not join "
+        "(DEADLINE_EXCEEDED: Barrier timed out.)\n"
+    )
+    assert distributed._STATE["lost"]

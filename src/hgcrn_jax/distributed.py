@@ -11,14 +11,26 @@ machine.
 Only the primary process (index 0) writes the run's files beside the checkpoints (config,
 budgets, logs, TensorBoard, calibration); orbax coordinates the checkpoint writes of all
 processes itself. The run directory must be on a file system every process sees.
+
+JAX's coordinator (a gRPC service on process 0) authenticates no one: any process that
+reaches its port can join the job as a peer, and so can the collectives' connections. The
+job's network must be trusted, as for NCCL and gloo jobs; the coordinator listens on the
+address it is given only (``JAX_COORDINATOR_BIND_ADDRESS`` binds it elsewhere), not on
+every interface as JAX's default does. A process that leaves the job (or a peer that was
+never one) fails the others' collectives: ``lost_process`` makes that one line naming the
+process, and ``end`` exits without JAX's shutdown, which would wait for the lost process
+and then abort.
 """
 
 from __future__ import annotations
 
 import os
+import re
+import sys
+import warnings
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NoReturn
 
 import jax
 import numpy as np
@@ -37,6 +49,7 @@ class Cluster:
     coordinator: str | None = None
     num_processes: int | None = None
     process_id: int | None = None
+    bind: str | None = None  # where process 0's coordinator listens: the coordinator's address
 
     @staticmethod
     def from_args(
@@ -62,6 +75,7 @@ class Cluster:
             coordinator or env.get("JAX_COORDINATOR_ADDRESS") or None,
             number(num_processes, "JAX_NUM_PROCESSES"),
             number(process_id, "JAX_PROCESS_ID"),
+            env.get("JAX_COORDINATOR_BIND_ADDRESS") or None,
         )
         c.check()
         return c
@@ -91,21 +105,93 @@ class Cluster:
         return self.coordinator is not None
 
 
+# whether this process joined a multi-process job, and whether that job lost a process
+_STATE = {"joined": False, "lost": False}
+# the runtime's status codes of a failed collective or coordinator call (not, say, an
+# out-of-memory RESOURCE_EXHAUSTED or an INVALID_ARGUMENT)
+_LOST = ("UNKNOWN", "UNAVAILABLE", "DEADLINE_EXCEEDED", "INTERNAL", "ABORTED", "CANCELLED")
+_STATUS = re.compile(r"^([A-Z_]+): ")
+_TASK = re.compile(r"[Tt]ask:?\s?(\d+)|stopped sending heartbeats\):\s*(\d+)")
+
+
 def initialize(cluster: Cluster) -> None:
     """Join the job ``cluster`` describes (nothing for a single process). Must run before
     any JAX computation. The CPU backend gets gloo collectives, so that CPU hosts (and
-    the tests) can run collectives across processes."""
+    the tests) can run collectives across processes. Process 0's coordinator listens on
+    the coordinator's address only (``Cluster.bind`` elsewhere)."""
     if not cluster.distributed:
         return
     jax.config.update("jax_cpu_collectives_implementation", "gloo")  # CPU backend only
-    if cluster.coordinator == AUTO:
-        jax.distributed.initialize()
-    else:
+    address, n, me, local = cluster.coordinator, cluster.num_processes, cluster.process_id, None
+    if address == AUTO:
+        address, n, me, local = _detect()
+    try:
         jax.distributed.initialize(
-            cluster.coordinator,
-            num_processes=cluster.num_processes,
-            process_id=cluster.process_id,
+            address,
+            num_processes=n,
+            process_id=me,
+            local_device_ids=local,
+            coordinator_bind_address=cluster.bind or address,
         )
+    except (jax.errors.JaxRuntimeError, ValueError) as err:
+        if address is None:
+            raise InputError("--coordinator", f"auto: no job to join ({err})") from None
+        _STATE["lost"] = True  # a half-made client: JAX's shutdown would wait for the job
+        raise InputError(
+            "--coordinator", f"{address}: process {me} of {n} could not join ({_brief(err)})"
+        ) from err
+    _STATE["joined"] = True
+
+
+def _detect() -> tuple[str | None, int | None, int | None, Any]:
+    """The coordinator address, process count, process id and local devices of a SLURM,
+    Open MPI or Kubernetes job, as ``jax.distributed.initialize()`` would detect them (so
+    that its coordinator can be bound to that address)."""
+    try:
+        from jax._src.clusters import ClusterEnv  # JAX's own job detection
+
+        return ClusterEnv.auto_detect_unset_distributed_params(None, None, None, None, None, 300)
+    except (ImportError, AttributeError, TypeError):  # another JAX: it detects, binds widely
+        warnings.warn(
+            "--coordinator auto: the coordinator listens on every interface "
+            "(set JAX_COORDINATOR_BIND_ADDRESS to bind it narrowly)",
+            stacklevel=2,
+        )
+        return None, None, None, None
+
+
+def _brief(err: BaseException, limit: int = 300) -> str:
+    """The first line of a runtime error, at most ``limit`` characters."""
+    text = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def lost_process(err: BaseException) -> str | None:
+    """For a runtime error in a multi-process job (a collective or coordinator call that
+    failed, as when another process left or was killed): one line naming this process
+    and, where the runtime's message says, the process that was lost; None for any other
+    error. ``end`` then exits without waiting for the lost process."""
+    if not _STATE["joined"] or not isinstance(err, (jax.errors.JaxRuntimeError, ValueError)):
+        return None
+    status = _STATUS.match(str(err))
+    if status is None or status.group(1) not in _LOST:
+        return None
+    _STATE["lost"] = True
+    me, n = jax.process_index(), jax.process_count()
+    ids = sorted({int(a or b) for a, b in _TASK.findall(str(err))} - {me})
+    who = f"process {', '.join(map(str, ids))}" if ids else "a process (it left or is unreachable)"
+    return f"process {me} of {n}: the job lost {who}: {_brief(err)}"
+
+
+def end(rc: int) -> NoReturn:
+    """Exit with ``rc``. After ``lost_process``, without JAX's shutdown at exit: that waits
+    for every process (up to 5 minutes) and then aborts this one with a fatal log. What is
+    checkpointed stays whole (orbax commits a checkpoint by a rename)."""
+    if _STATE["lost"]:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(rc)
+    raise SystemExit(rc)
 
 
 def process_count() -> int:

@@ -4,7 +4,8 @@ A thin CLI over ``hgcrn_jax.training``: rerunning the same command resumes the r
 its latest checkpoint; ``--stop-after N`` ends an invocation after N steps (checkpointed).
 A multi-host job runs this command once per host with ``--coordinator HOST:PORT
 --num-processes N --process-id I`` (or JAX's environment variables; ``--coordinator auto``
-under SLURM, Open MPI or Kubernetes), see ``hgcrn_jax.distributed``.
+under SLURM, Open MPI or Kubernetes), see ``hgcrn_jax.distributed``: the job's network must
+be trusted, and a process the job loses ends the others with one line naming it (exit 2).
 """
 
 from __future__ import annotations
@@ -13,6 +14,8 @@ import argparse
 import json
 import sys
 from pathlib import Path
+
+import jax
 
 from hgcrn_jax import distributed
 from hgcrn_jax.checkpoints import quiet_checkpoint_logs
@@ -61,8 +64,14 @@ def main(argv: list[str] | None = None) -> int:
         if not args.data.is_dir():
             raise MissingFileError(args.data, "data directory does not exist")
         final = train(cfg, args.data, args.run_dir, stop_after=args.stop_after)
-    except (UserError, NonFiniteLossError, ValueError) as err:
+    except (UserError, NonFiniteLossError) as err:
         print(f"error: {err}", file=sys.stderr)
+        return 2
+    except (ValueError, jax.errors.JaxRuntimeError) as err:
+        lost = distributed.lost_process(err)  # a multi-process job that lost a process
+        if lost is None and not isinstance(err, ValueError):
+            raise
+        print(f"error: {lost or err}", file=sys.stderr)
         return 2
     if distributed.is_primary():
         print(json.dumps(final, indent=1))
@@ -73,4 +82,4 @@ if __name__ == "__main__":
     from hgcrn_jax.hostenv import use_hugepages
 
     use_hugepages()  # XLA's buffers on huge pages: started again once with the tunable
-    raise SystemExit(main())
+    distributed.end(main())
