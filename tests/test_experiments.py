@@ -398,3 +398,31 @@ def test_the_quick_ensemble_sweep_reports_its_gain_and_reuses_a_kept_member(
     assert again.split("### self-ensemble")[1] == md.split("### self-ensemble")[1]
     assert not (runs / "ensemble-quick" / "member-1-s0").exists()
     assert stamps == {p: p.stat().st_mtime_ns for p in runs.rglob("sweep_result.json")}
+
+
+def test_train_determinism_compares_logs_and_parameters(trained_run, tmp_path):
+    """Two copies of one run are identical; one changed parameter or log row is found."""
+    import shutil
+
+    from experiments.train_determinism import compare_runs
+    from hgcrn_jax.package import package
+    from hgcrn_jax.runs import LOG_FILE, PARAMS_FILE, read_params
+
+    a, b = tmp_path / "a", tmp_path / "b"
+    for run in (a, b):
+        shutil.copytree(trained_run, run)
+        package(run, run / "m")
+    same = compare_runs(a, b)
+    assert same["identical"] and same["params_max_abs_diff"] == 0.0
+    assert same["first_differing_epoch"] is None and same["data"][0] == same["data"][1]
+    params = read_params(b / "m" / PARAMS_FILE)
+    name = sorted(params)[0]
+    params[name] = params[name] + np.float32(1e-3)
+    np.savez(b / "m" / PARAMS_FILE, **params)
+    rows = (b / LOG_FILE).read_text().splitlines()
+    rows[-1] = json.dumps({**json.loads(rows[-1]), "train_loss": -1.0})
+    (b / LOG_FILE).write_text("\n".join(rows) + "\n")
+    differ = compare_runs(a, b)
+    assert not differ["identical"] and differ["params_differing"] == [name]
+    assert differ["params_max_abs_diff"] == pytest.approx(1e-3, rel=1e-2)
+    assert differ["first_differing_epoch"] == len(rows) - 1
