@@ -838,6 +838,57 @@ def test_train_cli_errors_are_one_line(tmp_path, capsys):
     assert not (tmp_path / "r").exists()
 
 
+def test_a_second_training_into_the_same_run_directory_is_refused(tmp_path):
+    from hgcrn_jax.errors import OutputError
+    from hgcrn_jax.runs import LOCK_FILE, run_lock
+
+    run = tmp_path / "run"
+    held = rf"pid {os.getpid()}\); wait for it to end"
+    # a second open file description of the lock is another holder
+    with run_lock(run), pytest.raises(OutputError, match=held), run_lock(run):
+        pass
+    with run_lock(run):  # released on exit
+        pass
+    # a holder killed with -9 leaves its lock file (and pid) behind: it blocks nothing
+    code = (
+        "import sys, time; from hgcrn_jax.runs import run_lock\n"
+        "with run_lock(sys.argv[1]):\n    print('held', flush=True); time.sleep(600)"
+    )
+    proc = subprocess.Popen(
+        [sys.executable, "-c", code, str(run)], cwd=ROOT, stdout=subprocess.PIPE, text=True
+    )
+    try:
+        assert proc.stdout.readline() == "held\n"
+        other = rf"another training .*\(pid {proc.pid}\)"
+        with pytest.raises(OutputError, match=other), run_lock(run):
+            pass
+    finally:
+        proc.kill()
+        proc.wait()
+    assert (run / LOCK_FILE).read_text() == f"{proc.pid}\n"
+    with run_lock(run):
+        assert (run / LOCK_FILE).read_text() == f"{os.getpid()}\n"
+
+
+def test_the_train_cli_refuses_a_run_directory_another_training_holds(
+    tiny_processed, tmp_path, capsys
+):
+    from hgcrn_jax.runs import CONFIG_FILE, run_lock
+    from hgcrn_jax.train import main
+
+    run = tmp_path / "run"
+    argv = ["--data", str(tiny_processed), "--run-dir", str(run), "--preset", "tiny"]
+    argv += ["--set", "model.hidden=16", "--set", "train.batch_size=4"]
+    with run_lock(run):
+        assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err == (
+        f"error: {run}: another training is writing this run directory (pid {os.getpid()}); "
+        "wait for it to end or use another --run-dir\n"
+    )
+    assert not (run / CONFIG_FILE).exists()  # refused before it wrote anything
+
+
 def test_calibration_is_fitted_and_reported_on_disjoint_halves(trainer_and_data, tmp_path):
     from hgcrn_jax.evaluation import calibration_halves
     from hgcrn_jax.training import calibrate

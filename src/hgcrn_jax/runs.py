@@ -9,6 +9,8 @@ checkpoints, and loading a trained model from it for inference (eval, the API).
     log.jsonl            one row per epoch
     environment.json     library versions, code revision and machine of each training
                          invocation (``provenance``)
+    train.lock           held (``flock``) by the training that writes the run, with its
+                         pid; another training into the same directory is refused
 
 A model folder (``package.py``) holds the same JSON files and, instead of checkpoints,
 ``params.npz``: the best parameters, pickle-free. It loads the same way.
@@ -16,8 +18,11 @@ A model folder (``package.py``) holds the same JSON files and, instead of checkp
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import json
-from collections.abc import Callable
+import os
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -29,7 +34,12 @@ import orbax.checkpoint as ocp
 from hgcrn_jax import schema
 from hgcrn_jax.checkpoints import checkpoint_managers, close, restore
 from hgcrn_jax.config import Config
-from hgcrn_jax.errors import CorruptFileError, MissingFileError, SchemaMismatchError
+from hgcrn_jax.errors import (
+    CorruptFileError,
+    MissingFileError,
+    OutputError,
+    SchemaMismatchError,
+)
 from hgcrn_jax.fsutil import ensure_dir, write_bytes_atomic, write_json_atomic
 from hgcrn_jax.model import registry
 from hgcrn_jax.pipeline import EdgeBudgets, pack
@@ -40,6 +50,7 @@ CALIBRATION_FILE = "calibration.json"
 BUCKETS_FILE = "buckets.json"
 LOG_FILE = "log.jsonl"
 PARAMS_FILE = "params.npz"
+LOCK_FILE = "train.lock"
 SEP = "/"
 
 
@@ -107,6 +118,36 @@ def read_budgets(run: Path) -> EdgeBudgets:
 
 def load_run_config(run: Path) -> tuple[Config, EdgeBudgets]:
     return read_config(run), read_budgets(run)
+
+
+@contextlib.contextmanager
+def run_lock(run: Path) -> Iterator[None]:
+    """Hold the run directory for one training: an exclusive ``flock`` on its
+    ``train.lock``, released when the block ends or the process dies (the kernel drops
+    the locks of a dead process, so a lock file left behind blocks nothing). A second
+    training into the same directory is refused with an OutputError naming the holder's
+    pid, before it writes anything."""
+    ensure_dir(run)
+    path = Path(run) / LOCK_FILE
+    try:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)
+    except OSError as err:
+        raise OutputError(path, f"cannot open the run's lock ({err.strerror or err})") from err
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "unknown"
+            raise OutputError(
+                run,
+                f"another training is writing this run directory (pid {holder}); "
+                "wait for it to end or use another --run-dir",
+            ) from None
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        yield
+    finally:
+        os.close(fd)  # releases the lock
 
 
 def prepare_run(run: Path, cfg: Config, fit: Callable[[], EdgeBudgets]) -> EdgeBudgets:

@@ -11,6 +11,7 @@ read back from the best checkpoint itself, so a crash mid-save cannot lose it.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import sys
 import time
@@ -61,6 +62,7 @@ from hgcrn_jax.runs import (
     CALIBRATION_FILE,
     LOG_FILE,
     prepare_run,
+    run_lock,
     write_buckets,
     write_temperature,
 )
@@ -415,7 +417,9 @@ def train(
     """Train (or resume) and return the final validation metrics. ``stop_after`` ends this
     invocation after that many steps (with a checkpoint), e.g. for a timed job slot. In a
     multi-host job (``distributed.initialize`` first) every process calls this with the
-    same arguments; only the primary one writes the run's files and logs."""
+    same arguments; only the primary one writes the run's files and logs, and holds the
+    run directory's lock for as long as it trains (``runs.run_lock``: a second training
+    into the same directory is refused)."""
     try:
         registry.load_plugins(cfg.plugins)
     except (FileNotFoundError, ImportError) as err:
@@ -452,42 +456,44 @@ def train(
     def fit() -> EdgeBudgets:
         return replace(fit_edge_budgets(fit_sample(), t.batch_size // devices), devices=devices)
 
-    if primary:  # the others read what it wrote (or what was there)
-        budgets = prepare_run(run, cfg, fit)
-        if not (run / BUCKETS_FILE).is_file():  # batch-1 inference shapes, fitted once
-            write_buckets(run, fit_buckets(fit_sample()))
-        record_environment(run)  # the versions this invocation trains with
-    distributed.barrier("run directory prepared")
-    if not primary:
-        budgets = prepare_run(run, cfg, fit)
-    if budgets.devices != devices:
-        raise InputError(
-            run / "edge_budgets.json",
-            f"the run was started on {budgets.devices} devices, this job has {devices}; "
-            f"use --set train.devices={budgets.devices}",
-        )
-    trainer = Trainer(cfg, total, devices)
-    state = trainer.init(pack(take(tr.first_rows(), np.arange(budgets.batch_size)), budgets))
-    latest, best = checkpoint_managers(run)
-    writer = create_writer(run) if primary else NullWriter()
-    try:
-        return _loop(
-            cfg,
-            trainer,
-            state,
-            tr,
-            val,
-            budgets,
-            run,
-            (latest, best),
-            writer,
-            (per_epoch, total),
-            log,
-            stop_after,
-        )
-    finally:  # let orbax's background threads finish before the interpreter goes down
-        close(latest, best)
-        writer.close()
+    with contextlib.ExitStack() as held:
+        if primary:  # the others read what it wrote (or what was there)
+            held.enter_context(run_lock(run))  # one training per run directory
+            budgets = prepare_run(run, cfg, fit)
+            if not (run / BUCKETS_FILE).is_file():  # batch-1 inference shapes, fitted once
+                write_buckets(run, fit_buckets(fit_sample()))
+            record_environment(run)  # the versions this invocation trains with
+        distributed.barrier("run directory prepared")
+        if not primary:
+            budgets = prepare_run(run, cfg, fit)
+        if budgets.devices != devices:
+            raise InputError(
+                run / "edge_budgets.json",
+                f"the run was started on {budgets.devices} devices, this job has {devices}; "
+                f"use --set train.devices={budgets.devices}",
+            )
+        trainer = Trainer(cfg, total, devices)
+        state = trainer.init(pack(take(tr.first_rows(), np.arange(budgets.batch_size)), budgets))
+        latest, best = checkpoint_managers(run)
+        writer = create_writer(run) if primary else NullWriter()
+        try:
+            return _loop(
+                cfg,
+                trainer,
+                state,
+                tr,
+                val,
+                budgets,
+                run,
+                (latest, best),
+                writer,
+                (per_epoch, total),
+                log,
+                stop_after,
+            )
+        finally:  # let orbax's background threads finish before the interpreter goes down
+            close(latest, best)
+            writer.close()
 
 
 def _quiet(*_: Any) -> None:
