@@ -6,6 +6,7 @@ import json
 import shutil
 import struct
 
+import jax
 import numpy as np
 import pandas as pd
 
@@ -354,3 +355,34 @@ def test_a_packaged_model_loads_and_forecasts_like_its_run(trained_run, av2_samp
         )
         == 0
     )
+
+
+def test_a_checkpoint_replaced_while_it_is_read_is_read_from_its_replacement(
+    trained_run, tmp_path, monkeypatch
+):
+    import hgcrn_jax.checkpoints as ck
+    from hgcrn_jax.inference import load_model
+
+    run = _copy_run(trained_run, tmp_path)
+    best = run / "best"
+    (old,) = [p for p in best.iterdir() if p.name.isdigit()]
+    new = best / str(int(old.name) + 2)
+    check = ck._check_fits
+    calls = []
+
+    def replaced_meanwhile(step_dir, abstract_state):
+        # a training saves a newer best, then deletes the one listed, between the
+        # listing and the read
+        if not calls:
+            shutil.copytree(old, new)
+            shutil.rmtree(old)
+        calls.append(step_dir.name)
+        return check(step_dir, abstract_state)
+
+    monkeypatch.setattr(ck, "_check_fits", replaced_meanwhile)
+    model = load_model(run)
+    assert calls == [old.name, new.name]
+    assert model.checkpoint["kind"] == "best" and model.checkpoint["step"] == int(new.name)
+    want = load_model(trained_run).params
+    for a, b in zip(jax.tree.leaves(model.params), jax.tree.leaves(want)):
+        np.testing.assert_array_equal(a, b)

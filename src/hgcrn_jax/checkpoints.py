@@ -4,6 +4,7 @@ and at each epoch end) and the best by validation (``best/``), each with JSON me
 from __future__ import annotations
 
 import contextlib
+import time
 from pathlib import Path
 from typing import Any
 
@@ -98,6 +99,32 @@ def restore(
             f"run's configuration ({type(err).__name__}: {first})",
         ) from err
     return out["state"], out["meta"]
+
+
+def restore_newest(
+    mngr: ocp.CheckpointManager, abstract_state, attempts: int = 5
+) -> tuple[int, Any, dict]:
+    """(step, state, meta) of the newest checkpoint, read consistently while a training
+    may be writing the same folder: it keeps one best and two latest checkpoints, so the
+    step listed can be deleted by a newer save before it is read. A read that fails
+    because its step was replaced (no longer listed, or its folder gone) is retried on the
+    newest; a checkpoint that is there and still fails to read is an error at once."""
+    for attempt in range(1, attempts + 1):
+        mngr.reload()  # the steps on disk now, not when the manager was made
+        step = mngr.latest_step()
+        if step is None:
+            raise CorruptFileError(Path(mngr.directory), "no checkpoint left to read")
+        try:
+            state, meta = restore(mngr, abstract_state, step)
+        except (CorruptFileError, SchemaMismatchError):
+            mngr.reload()
+            gone = step not in mngr.all_steps() or not (Path(mngr.directory) / str(step)).is_dir()
+            if not gone or attempt == attempts:
+                raise
+            time.sleep(0.05 * attempt)  # a save in progress: let it finish
+        else:
+            return step, state, meta
+    raise AssertionError("attempts must be at least 1")
 
 
 def _shapes(tree) -> dict[str, tuple[int, ...]]:

@@ -32,7 +32,7 @@ import numpy as np
 import orbax.checkpoint as ocp
 
 from hgcrn_jax import schema
-from hgcrn_jax.checkpoints import checkpoint_managers, close, restore
+from hgcrn_jax.checkpoints import checkpoint_managers, close, restore_newest
 from hgcrn_jax.config import Config
 from hgcrn_jax.errors import (
     CorruptFileError,
@@ -309,8 +309,10 @@ def load_trained(run: Path, init_state) -> LoadedRun:
         if mngr.latest_step() is None:
             raise MissingFileError(run / "checkpoints", "the run has no checkpoint yet")
         state = init_state(cfg, budgets, dummy_batch(cfg, budgets))
-        state, meta = restore(mngr, jax.tree.map(ocp.utils.to_shape_dtype_struct, state))
-        info = {"kind": kind, "step": int(mngr.latest_step()), "meta": dict(meta)}
+        # a training may replace the checkpoint while it is read: the newest is read
+        like = jax.tree.map(ocp.utils.to_shape_dtype_struct, state)
+        step, state, meta = restore_newest(mngr, like)
+        info = {"kind": kind, "step": int(step), "meta": dict(meta)}
     finally:  # orbax's threads must end before the interpreter does
         close(latest, best)
     return LoadedRun(run, cfg, budgets, state["params"], temperature, info, top_mode_temperature)
