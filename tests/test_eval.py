@@ -386,3 +386,33 @@ def test_a_checkpoint_replaced_while_it_is_read_is_read_from_its_replacement(
     want = load_model(trained_run).params
     for a, b in zip(jax.tree.leaves(model.params), jax.tree.leaves(want)):
         np.testing.assert_array_equal(a, b)
+
+
+def test_submission_writers_refuse_non_finite_forecasts_and_bad_probabilities(tmp_path):
+    import pytest
+
+    from hgcrn_jax.errors import InputError
+    from hgcrn_jax.submission import submission_table, write_submission
+
+    rng = np.random.default_rng(0)
+    f = rng.normal(size=(3, 6, 60, 2))
+    p = rng.uniform(0.1, 1.0, (3, 6))
+    sids, tids = ["s0", "s1", "s2"], ["t0", "t1", "t2"]
+    path = tmp_path / "sub.parquet"
+    for value in (np.nan, np.inf, -np.inf):
+        bad = f.copy()
+        bad[1, 2, 7, 0] = value
+        with pytest.raises(InputError, match=r"^scenario s1: track 't1' has a non-finite fore"):
+            write_submission(path, submission_table(sids, tids, bad, p))
+    for value in (0.0, -0.5, np.nan, np.inf):
+        bad = p.copy()
+        bad[2, 4] = value
+        with pytest.raises(InputError, match=r"^scenario s2: track 't2' has probabilities .* pos"):
+            write_submission(path, submission_table(sids, tids, f, bad))
+    bad = f.copy()
+    bad[:2] = np.nan
+    with pytest.raises(InputError, match=r"scenario s0: .* \(and 1 more tracks\); no submission"):
+        submission_table(sids, tids, bad, p)
+    assert not path.exists() and not list(tmp_path.iterdir())
+    write_submission(path, submission_table(sids, tids, f, p))  # good values still write
+    assert len(pd.read_parquet(path)) == 18

@@ -288,6 +288,33 @@ def test_the_av1_submission_has_the_official_layout(tmp_path):
     assert not (tmp_path / "x.h5").exists()
 
 
+def test_the_av1_submission_refuses_bad_values_and_ids_float64_cannot_hold(tmp_path):
+    from hgcrn_jax.errors import InputError
+    from hgcrn_jax.submission import write_av1_submission
+
+    rng = np.random.default_rng(2)
+    traj = rng.normal(size=(2, 6, 30, 2)) * 100 + 3000.0
+    prob = rng.uniform(0.1, 1.0, (2, 6))
+    path = tmp_path / "sub.h5"
+    bad = traj.copy()
+    bad[1, 0, 3, 1] = np.nan
+    with pytest.raises(InputError, match=r"^scenario 12: track 'focal-12' has a non-finite"):
+        write_av1_submission(path, ["7", "12"], bad, prob, ["focal-7", "focal-12"])
+    for value in (0.0, -1.0, np.nan):
+        p = prob.copy()
+        p[0, 5] = value
+        with pytest.raises(InputError, match=r"^scenario 7: track 'AGENT' has probabilities"):
+            write_av1_submission(path, ["7", "12"], traj, p)
+    # 2^53 + 1 would be stored as 2^53; a 400-digit id does not fit a float at all
+    for big in (str(2**53 + 1), "9" * 400):
+        with pytest.raises(InputError, match=r"beyond 2\^53, which the submission's float64"):
+            write_av1_submission(path, ["7", big], traj, prob)
+    assert not list(tmp_path.iterdir())  # nothing written, not even a temporary
+    assert write_av1_submission(path, ["7", str(2**53)], traj, prob) == 2 * 6 * 30
+    with h5py.File(path) as hf:
+        assert set(hf["argoverse_forecasting"][:, 0]) == {7.0, float(2**53)}
+
+
 def _random_city(rng, n_lanes: int) -> av1.CityMap:
     """A city of ``n_lanes`` random short lanes of 10 points over a 2 km square."""
     from hgcrn_jax.scenario import LaneMap

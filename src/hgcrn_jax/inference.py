@@ -161,7 +161,13 @@ def evaluate(
         pick[:, 0] = True  # the focal track
         s, a = np.nonzero(pick)
         if Path(submission).suffix == ".h5":  # AV1: the AGENT (focal) only
-            rows = write_av1_submission(submission, data["scenario_id"], city[:, 0], probs[:, 0])
+            rows = write_av1_submission(
+                submission,
+                data["scenario_id"],
+                city[:, 0],
+                probs[:, 0],
+                data["agent_track_id"][:, 0],
+            )
         else:
             table = submission_table(
                 data["scenario_id"][s], data["agent_track_id"][s, a], city[s, a], probs[s, a]
