@@ -416,3 +416,29 @@ def test_submission_writers_refuse_non_finite_forecasts_and_bad_probabilities(tm
     assert not path.exists() and not list(tmp_path.iterdir())
     write_submission(path, submission_table(sids, tids, f, p))  # good values still write
     assert len(pd.read_parquet(path)) == 18
+
+
+def test_api_refuses_non_finite_arrays_naming_them(trained_run, av2_sample_dir):
+    import pytest
+
+    from hgcrn_jax.api import Forecaster
+    from hgcrn_jax.errors import InvalidValuesError
+    from hgcrn_jax.graph.build import build_graph
+    from hgcrn_jax.io.av2 import read_scenario_dir
+
+    fc = Forecaster.from_run(trained_run)
+    scen, lmap = read_scenario_dir(av2_sample_dir)
+    ok, _ = build_graph(scen, lmap, fc.cfg.graph)
+    traj, _ = fc.predict_arrays(ok)
+    assert np.isfinite(traj).all()
+    for name, index, value in (
+        ("agent_state", (0, 0, 1), np.nan),
+        ("agent_history", (3, 5, 0), np.inf),
+        ("lane_feat", (2, 0), -np.inf),
+        ("rotation", (), np.nan),
+    ):
+        bad = {k: v.copy() for k, v in ok.items()}
+        bad[name][index] = value
+        want = rf"^scene-7: array {name} holds 1 non-finite values \({value}"
+        with pytest.raises(InvalidValuesError, match=want):
+            fc.predict_arrays(bad, "scene-7")

@@ -15,6 +15,7 @@ import numpy as np
 
 from hgcrn_jax import schema
 from hgcrn_jax.config import Config
+from hgcrn_jax.errors import InvalidValuesError
 from hgcrn_jax.evaluation import probabilities
 from hgcrn_jax.graph.build import build_graph
 from hgcrn_jax.io.formats import read_any
@@ -52,8 +53,11 @@ class Forecaster:
     ) -> tuple[np.ndarray, np.ndarray]:
         """One scenario's schema arrays -> (A, K, F, 2) scenario frame, (A, K) probabilities.
         Arrays of another schema version or graph configuration are refused
-        (SchemaMismatchError), as the CLI refuses such shards."""
+        (SchemaMismatchError), as the CLI refuses such shards, and so are NaN or infinite
+        values in any array the model or the city frame reads (InvalidValuesError naming
+        the array): they would come out as NaN forecasts."""
         schema.check(arrays, self.cfg.graph, source)
+        _check_finite(arrays, source)
         rows = {k: v[None] for k, v in arrays.items()}
         budgets = pick_bucket(rows, self.buckets) if self.buckets else full_budgets(rows, 1)
         batch = pack(rows, budgets)
@@ -77,6 +81,19 @@ class Forecaster:
             keep &= arrays["agent_scored"]
         keep[0] = True  # the focal agent
         return {str(arrays["agent_track_id"][i]): (city[i], prob[i]) for i in np.nonzero(keep)[0]}
+
+
+def _check_finite(arrays: dict[str, np.ndarray], source: str) -> None:
+    for name, arr in schema.model_inputs(arrays).items():
+        if arr.dtype.kind == "f" and not np.isfinite(arr).all():
+            bad = ~np.isfinite(arr)
+            first = tuple(int(i) for i in np.argwhere(bad)[0])
+            at = f" at {list(first)}" if first else ""
+            raise InvalidValuesError(
+                source,
+                f"array {name} holds {int(bad.sum())} non-finite values ({arr[first]}{at}); "
+                "refused: the forecasts would be NaN",
+            )
 
 
 def forecast(run: str | Path, scenario_dir: str | Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
