@@ -140,6 +140,31 @@ def test_nan_positions(sample_copy):
     assert p.name in str(info.value)
 
 
+def test_float_timesteps_are_rounded_only_near_an_integer(sample_copy, av2_sample_dir):
+    want = av2.read_scenario(next(av2_sample_dir.glob("*.parquet")))
+
+    def noisy(df):  # float timesteps a hair off their integers: the same scenario
+        df["timestep"] = df["timestep"].astype(float) + np.where(df.index % 2, 1e-9, -1e-9)
+        return df
+
+    _edit_parquet(sample_copy, noisy)
+    got, _ = av2.read_scenario_dir(sample_copy)
+    np.testing.assert_array_equal(got.valid, want.valid)
+    np.testing.assert_array_equal(got.positions, want.positions)
+
+    def fractional(df):  # 10.5 was truncated to 10
+        df.loc[df.index[5], "timestep"] = 10.5
+        return df
+
+    p = _edit_parquet(sample_copy, fractional)
+    with pytest.raises(errors.InvalidValuesError, match=r"timestep 10.5 is not a whole step \(1 "):
+        av2.read_scenario_dir(sample_copy)
+    p = _edit_parquet(sample_copy, lambda df: df.assign(timestep=df["timestep"] + 0.25))
+    with pytest.raises(errors.InvalidValuesError, match=r"\(\d{3,} such rows\)") as info:
+        av2.read_scenario_dir(sample_copy)
+    assert p.name in str(info.value)
+
+
 def test_unknown_object_type(sample_copy):
     def hovercraft(df):
         df.loc[df.track_id == "138951", "object_type"] = "hovercraft"

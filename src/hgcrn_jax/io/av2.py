@@ -111,7 +111,9 @@ def iter_split(
 
 
 def read_scenario(path: str | Path) -> Scenario:
-    """Read ``scenario_<id>.parquet`` into a dense Scenario (missing rows masked)."""
+    """Read ``scenario_<id>.parquet`` into a dense Scenario (missing rows masked).
+    Timesteps stored as floats are rounded where within ``TIMESTEP_TOLERANCE`` of an
+    integer and refused otherwise (``_timesteps``), never truncated."""
     path = Path(path)
     if not path.is_file():
         raise MissingFileError(path, "scenario parquet is missing")
@@ -132,6 +134,26 @@ def read_scenario(path: str | Path) -> Scenario:
         raise InvalidValuesError(path, f"unreadable values ({type(err).__name__}: {err})") from err
 
 
+TIMESTEP_TOLERANCE = 1e-6  # how far from an integer a float timestep may be
+
+
+def _timesteps(path: Path, values: np.ndarray) -> np.ndarray:
+    """The timestep column as integers. A float column (written by another tool) is
+    rounded where every value lies within ``TIMESTEP_TOLERANCE`` of an integer; a value
+    with a fractional part (2.5), or NaN, is refused with InvalidValuesError, not
+    truncated to the step before it."""
+    if values.dtype.kind == "f":
+        whole = np.round(values)
+        off = ~(np.abs(values - whole) <= TIMESTEP_TOLERANCE)  # NaN and inf too
+        if off.any():
+            first, rows = float(values[off][0]), int(off.sum())
+            raise InvalidValuesError(
+                path, f"timestep {first!r} is not a whole step ({rows} such rows)"
+            )
+        values = whole
+    return values.astype(np.int64)
+
+
 def _scenario(path: Path, table: pa.Table) -> Scenario:
     """The dense Scenario of a parquet table that has every column of the schema."""
 
@@ -140,7 +162,7 @@ def _scenario(path: Path, table: pa.Table) -> Scenario:
 
     track_col = col("track_id").astype(str)
     codes, uniques = pd.factorize(track_col, sort=False)  # first-appearance order
-    timestep = col("timestep").astype(np.int64)
+    timestep = _timesteps(path, col("timestep"))
     num_steps = int(table.column("num_timestamps")[0].as_py())
     if timestep.min() < 0 or timestep.max() >= num_steps:
         raise InvalidValuesError(path, f"timesteps outside 0..{num_steps - 1}")
