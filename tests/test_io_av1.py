@@ -151,6 +151,39 @@ def test_a_city_map_is_parsed_once_then_read_from_its_cache(av1_root, monkeypatc
         av1.load_city_map(maps, "MIA")
 
 
+def test_a_tampered_map_cache_is_rebuilt_and_said_so(av1_root, capsys):
+    maps = av1_root / "hd_maps" / "map_files"
+    want = av1.load_city_map(maps, "PIT").crop(np.zeros(2), 500.0).lane_segments.keys()
+    assert len(want) == len(straight_road().lane_segments)
+    cache = maps / av1.CACHE_DIR / f"{av1.CITY_MAPS['PIT']}.npz"
+    good = dict(np.load(cache, allow_pickle=False))
+
+    def tamper(checksum: bool, **arrays):
+        body = {**good, **arrays}
+        if checksum:  # recorded anew: only the arrays' consistency gives them away
+            fields = {f: body[f] for f in av1.CityMap.__dataclass_fields__}
+            body["arrays_sha256"] = av1._city_digest(av1.CityMap(**fields))
+        np.savez(cache, **body)  # the right xml_sha256 all the same
+        av1.load_city_map.cache_clear()
+        capsys.readouterr()
+
+    for checksum, arrays, why in (
+        (False, {"points": good["points"] + 1e6}, "do not match the checksum"),
+        (True, {"start": good["start"][::-1].copy()}, "lane offsets do not fit its points"),
+        (True, {"succ": good["succ"] + [[99, 0]]}, "succ pairs do not point at its lanes"),
+    ):
+        tamper(checksum, **arrays)
+        city = av1.load_city_map(maps, "PIT")
+        err = capsys.readouterr().err
+        assert err.startswith(f"warning: {cache}: its ") and why in err, err
+        assert err.count("\n") == 1
+        assert err.endswith(f"; rebuilding it from {av1.CITY_MAPS['PIT']}\n")
+        assert city.crop(np.zeros(2), 500.0).lane_segments.keys() == want
+        av1.load_city_map.cache_clear()  # the rebuilt cache is trusted again, silently
+        np.testing.assert_array_equal(av1.load_city_map(maps, "PIT").points, good["points"])
+        assert capsys.readouterr().err == ""
+
+
 def test_the_format_is_detected_and_an_av1_sequence_becomes_a_graph(av1_root, av2_sample_dir):
     assert formats.detect(av2_sample_dir).name == "av2"
     assert formats.detect(av2_sample_dir.parent).name == "av2"

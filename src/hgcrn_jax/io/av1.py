@@ -26,14 +26,17 @@ How AV1's raw rows become a ``Scenario``:
   track, every other track is unscored (AV1 scores the AGENT alone).
 
 A city map is parsed once, its lane centerlines indexed by a k-d tree and cached to disk
-(``<maps>/.hgcrn-cache/<xml name>.npz``, rebuilt when the XML changes); a sequence gets
+(``<maps>/.hgcrn-cache/<xml name>.npz``, rebuilt when the XML changes, and when its
+arrays do not match the checksum it records or do not fit together); a sequence gets
 the lanes within ``MAP_RADIUS`` of its AGENT's last observed position.
 """
 
 from __future__ import annotations
 
+import hashlib
 import io
 import os
+import sys
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 from functools import lru_cache
@@ -66,7 +69,7 @@ CITY_MAPS = {  # the two cities of the real dataset; any city's map is found by 
 MAP_GLOB = "pruned_argoverse_{city}_*_vector_map.xml"
 MAPS_ENV = "HGCRN_AV1_MAPS"  # the map folder, where it is not found beside the data
 CACHE_DIR = ".hgcrn-cache"
-CACHE_VERSION = 1
+CACHE_VERSION = 2  # 2: with the sha256 of its arrays
 TYPES = {"AV": "vehicle", "AGENT": "vehicle", "OTHERS": "unknown"}
 TURNS = ("NONE", "LEFT", "RIGHT")
 
@@ -390,18 +393,76 @@ def load_city_map(maps_dir: Path, city: str) -> CityMap:
         try:
             with np.load(cache, allow_pickle=False) as z:
                 if int(z["version"]) == CACHE_VERSION and str(z["xml_sha256"]) == digest:
-                    return CityMap(*(z[f] for f in CityMap.__dataclass_fields__))
-        except (OSError, ValueError, KeyError):
+                    m = CityMap(*(z[f] for f in CityMap.__dataclass_fields__))
+                    problem = _city_problem(m, str(z["arrays_sha256"]))
+                    if problem is None:
+                        return m
+                    print(
+                        f"warning: {cache}: {problem}; rebuilding it from {xml.name}",
+                        file=sys.stderr,
+                    )
+        except (OSError, ValueError, KeyError, EOFError):
             pass  # a broken cache is rebuilt below
     m = parse_vector_map(xml)
     buf = io.BytesIO()
     arrays = {f: getattr(m, f) for f in CityMap.__dataclass_fields__}
-    np.savez(buf, version=CACHE_VERSION, xml_sha256=digest, **arrays)
+    np.savez(buf, version=CACHE_VERSION, xml_sha256=digest, arrays_sha256=_city_digest(m), **arrays)
     try:
         write_bytes_atomic(cache, buf.getvalue())
     except OutputError:  # a read-only map folder: parse again next time
         return m
     return m
+
+
+# the dtypes parse_vector_map gives each CityMap array; the cache must hold the same
+_CITY_DTYPES = {
+    "lane_id": np.int64,
+    "start": np.int64,
+    "points": np.float64,
+    "is_intersection": np.bool_,
+    "has_traffic_control": np.bool_,
+    "turn": np.int8,
+    "left": np.int64,
+    "right": np.int64,
+    "pred": np.int64,
+    "succ": np.int64,
+}
+
+
+def _city_digest(m: CityMap) -> str:
+    """The sha256 of a city map's arrays: names, dtypes, shapes and bytes."""
+    h = hashlib.sha256()
+    for f in CityMap.__dataclass_fields__:
+        a = np.ascontiguousarray(getattr(m, f))
+        h.update(f"{f}:{a.dtype.str}:{a.shape};".encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+def _city_problem(m: CityMap, recorded_sha256: str) -> str | None:
+    """Why a cached city map cannot be trusted (None: it can): its arrays differ from
+    the checksum recorded with them, or do not fit together as a parsed map's do."""
+    for f, dtype in _CITY_DTYPES.items():
+        if getattr(m, f).dtype != dtype:
+            return f"its {f} array is {getattr(m, f).dtype}, not {np.dtype(dtype)}"
+    if _city_digest(m) != recorded_sha256:
+        return "its arrays do not match the checksum recorded with them"
+    n = len(m.lane_id)
+    per_lane = ("lane_id", "is_intersection", "has_traffic_control", "turn", "left", "right")
+    if n == 0 or any(getattr(m, f).shape != (n,) for f in per_lane):
+        return "its per-lane arrays differ in length"
+    if m.points.ndim != 2 or m.points.shape[1] != 2 or not np.isfinite(m.points).all():
+        return "its lane points are not finite (x, y) pairs"
+    s = m.start
+    if s.shape != (n + 1,) or s[0] != 0 or s[-1] != len(m.points) or (np.diff(s) < 2).any():
+        return "its lane offsets do not fit its points"
+    if not ((m.turn >= 0) & (m.turn < len(TURNS))).all():
+        return "its turn directions are out of range"
+    for f in ("pred", "succ"):
+        a = getattr(m, f)
+        if a.ndim != 2 or a.shape[1] != 2 or ((a[:, 0] < 0) | (a[:, 0] >= n)).any():
+            return f"its {f} pairs do not point at its lanes"
+    return None
 
 
 def find_maps_dir(path: str | Path) -> Path:
