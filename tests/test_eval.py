@@ -442,3 +442,24 @@ def test_api_refuses_non_finite_arrays_naming_them(trained_run, av2_sample_dir):
         want = rf"^scene-7: array {name} holds 1 non-finite values \({value}"
         with pytest.raises(InvalidValuesError, match=want):
             fc.predict_arrays(bad, "scene-7")
+
+
+def test_eval_of_a_raw_split_of_bad_scenes_says_how_many_and_why(
+    trained_run, av2_sample_dir, tmp_path, capsys
+):
+    split = tmp_path / "split"
+    shutil.copytree(av2_sample_dir, split / "s1")
+    next((split / "s1").glob("*.json")).unlink()
+    argv = ["--checkpoint", str(trained_run), "--data", str(split)]
+    assert ev.main(argv) == 2
+    err = capsys.readouterr().err.splitlines()[-1]  # after the line of the loaded checkpoint
+    assert err == (
+        f"error: {split}: no readable scenario: the folder holds 1 AV2 scenario folder and "
+        "1 was skipped: s1/log_map_archive_s1.json: map JSON is missing"
+    )
+    shutil.copytree(av2_sample_dir, split / "s2")
+    next((split / "s2").glob("*.parquet")).write_bytes(b"broken")
+    assert ev.main(argv) == 2
+    err = capsys.readouterr().err
+    assert "holds 2 AV2 scenario folders and 2 were skipped: s1/log_map" in err
+    assert "; s2/scenario_" in err and "cannot read parquet" in err

@@ -5,6 +5,7 @@ for a run; write submissions and figures. ``eval.py`` is its CLI."""
 
 from __future__ import annotations
 
+import os
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -298,9 +299,22 @@ def load_data(
         rows.append(arrays)
         raw.append(d)
     if not rows:
-        raise MissingFileError(
-            path,
-            "no readable scenario: neither a preprocessed split (with "
-            "manifest.json) nor a folder of AV2 scenario folders or AV1 sequence CSVs",
-        )
+        raise InputError(path, _none_readable(path, form.name, len(dirs), skipped))
     return schema.stack(rows, cfg.graph), skipped, raw
+
+
+def _none_readable(path: Path, form: str, found: int, skipped: list[dict], show: int = 3) -> str:
+    """Why a raw split gave no scenario: how many it holds, that all were skipped, and
+    the reasons of the first ``show`` (their paths relative to the split)."""
+    what = "AV1 sequence CSV" if form == "av1" else "AV2 scenario folder"
+    if not found:
+        return f"no readable scenario: the folder holds no {what}"
+    prefix = f"{path}{os.sep}"
+    reasons = [
+        s["reason"][len(prefix) :] if s["reason"].startswith(prefix) else s["reason"]
+        for s in skipped[:show]
+    ]
+    more = f"; and {len(skipped) - show} more" if len(skipped) > show else ""
+    n = len(skipped)
+    holds = f"{found} {what}{'s' if found > 1 else ''} and {n} {'was' if n == 1 else 'were'}"
+    return f"no readable scenario: the folder holds {holds} skipped: {'; '.join(reasons)}{more}"
