@@ -6,6 +6,7 @@ import json
 import shutil
 import struct
 
+import jax
 import numpy as np
 import pandas as pd
 
@@ -354,3 +355,111 @@ def test_a_packaged_model_loads_and_forecasts_like_its_run(trained_run, av2_samp
         )
         == 0
     )
+
+
+def test_a_checkpoint_replaced_while_it_is_read_is_read_from_its_replacement(
+    trained_run, tmp_path, monkeypatch
+):
+    import hgcrn_jax.checkpoints as ck
+    from hgcrn_jax.inference import load_model
+
+    run = _copy_run(trained_run, tmp_path)
+    best = run / "best"
+    (old,) = [p for p in best.iterdir() if p.name.isdigit()]
+    new = best / str(int(old.name) + 2)
+    check = ck._check_fits
+    calls = []
+
+    def replaced_meanwhile(step_dir, abstract_state):
+        # a training saves a newer best, then deletes the one listed, between the
+        # listing and the read
+        if not calls:
+            shutil.copytree(old, new)
+            shutil.rmtree(old)
+        calls.append(step_dir.name)
+        return check(step_dir, abstract_state)
+
+    monkeypatch.setattr(ck, "_check_fits", replaced_meanwhile)
+    model = load_model(run)
+    assert calls == [old.name, new.name]
+    assert model.checkpoint["kind"] == "best" and model.checkpoint["step"] == int(new.name)
+    want = load_model(trained_run).params
+    for a, b in zip(jax.tree.leaves(model.params), jax.tree.leaves(want)):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_submission_writers_refuse_non_finite_forecasts_and_bad_probabilities(tmp_path):
+    import pytest
+
+    from hgcrn_jax.errors import InputError
+    from hgcrn_jax.submission import submission_table, write_submission
+
+    rng = np.random.default_rng(0)
+    f = rng.normal(size=(3, 6, 60, 2))
+    p = rng.uniform(0.1, 1.0, (3, 6))
+    sids, tids = ["s0", "s1", "s2"], ["t0", "t1", "t2"]
+    path = tmp_path / "sub.parquet"
+    for value in (np.nan, np.inf, -np.inf):
+        bad = f.copy()
+        bad[1, 2, 7, 0] = value
+        with pytest.raises(InputError, match=r"^scenario s1: track 't1' has a non-finite fore"):
+            write_submission(path, submission_table(sids, tids, bad, p))
+    for value in (0.0, -0.5, np.nan, np.inf):
+        bad = p.copy()
+        bad[2, 4] = value
+        with pytest.raises(InputError, match=r"^scenario s2: track 't2' has probabilities .* pos"):
+            write_submission(path, submission_table(sids, tids, f, bad))
+    bad = f.copy()
+    bad[:2] = np.nan
+    with pytest.raises(InputError, match=r"scenario s0: .* \(and 1 more tracks\); no submission"):
+        submission_table(sids, tids, bad, p)
+    assert not path.exists() and not list(tmp_path.iterdir())
+    write_submission(path, submission_table(sids, tids, f, p))  # good values still write
+    assert len(pd.read_parquet(path)) == 18
+
+
+def test_api_refuses_non_finite_arrays_naming_them(trained_run, av2_sample_dir):
+    import pytest
+
+    from hgcrn_jax.api import Forecaster
+    from hgcrn_jax.errors import InvalidValuesError
+    from hgcrn_jax.graph.build import build_graph
+    from hgcrn_jax.io.av2 import read_scenario_dir
+
+    fc = Forecaster.from_run(trained_run)
+    scen, lmap = read_scenario_dir(av2_sample_dir)
+    ok, _ = build_graph(scen, lmap, fc.cfg.graph)
+    traj, _ = fc.predict_arrays(ok)
+    assert np.isfinite(traj).all()
+    for name, index, value in (
+        ("agent_state", (0, 0, 1), np.nan),
+        ("agent_history", (3, 5, 0), np.inf),
+        ("lane_feat", (2, 0), -np.inf),
+        ("rotation", (), np.nan),
+    ):
+        bad = {k: v.copy() for k, v in ok.items()}
+        bad[name][index] = value
+        want = rf"^scene-7: array {name} holds 1 non-finite values \({value}"
+        with pytest.raises(InvalidValuesError, match=want):
+            fc.predict_arrays(bad, "scene-7")
+
+
+def test_eval_of_a_raw_split_of_bad_scenes_says_how_many_and_why(
+    trained_run, av2_sample_dir, tmp_path, capsys
+):
+    split = tmp_path / "split"
+    shutil.copytree(av2_sample_dir, split / "s1")
+    next((split / "s1").glob("*.json")).unlink()
+    argv = ["--checkpoint", str(trained_run), "--data", str(split)]
+    assert ev.main(argv) == 2
+    err = capsys.readouterr().err.splitlines()[-1]  # after the line of the loaded checkpoint
+    assert err == (
+        f"error: {split}: no readable scenario: the folder holds 1 AV2 scenario folder and "
+        "1 was skipped: s1/log_map_archive_s1.json: map JSON is missing"
+    )
+    shutil.copytree(av2_sample_dir, split / "s2")
+    next((split / "s2").glob("*.parquet")).write_bytes(b"broken")
+    assert ev.main(argv) == 2
+    err = capsys.readouterr().err
+    assert "holds 2 AV2 scenario folders and 2 were skipped: s1/log_map" in err
+    assert "; s2/scenario_" in err and "cannot read parquet" in err

@@ -151,6 +151,39 @@ def test_a_city_map_is_parsed_once_then_read_from_its_cache(av1_root, monkeypatc
         av1.load_city_map(maps, "MIA")
 
 
+def test_a_tampered_map_cache_is_rebuilt_and_said_so(av1_root, capsys):
+    maps = av1_root / "hd_maps" / "map_files"
+    want = av1.load_city_map(maps, "PIT").crop(np.zeros(2), 500.0).lane_segments.keys()
+    assert len(want) == len(straight_road().lane_segments)
+    cache = maps / av1.CACHE_DIR / f"{av1.CITY_MAPS['PIT']}.npz"
+    good = dict(np.load(cache, allow_pickle=False))
+
+    def tamper(checksum: bool, **arrays):
+        body = {**good, **arrays}
+        if checksum:  # recorded anew: only the arrays' consistency gives them away
+            fields = {f: body[f] for f in av1.CityMap.__dataclass_fields__}
+            body["arrays_sha256"] = av1._city_digest(av1.CityMap(**fields))
+        np.savez(cache, **body)  # the right xml_sha256 all the same
+        av1.load_city_map.cache_clear()
+        capsys.readouterr()
+
+    for checksum, arrays, why in (
+        (False, {"points": good["points"] + 1e6}, "do not match the checksum"),
+        (True, {"start": good["start"][::-1].copy()}, "lane offsets do not fit its points"),
+        (True, {"succ": good["succ"] + [[99, 0]]}, "succ pairs do not point at its lanes"),
+    ):
+        tamper(checksum, **arrays)
+        city = av1.load_city_map(maps, "PIT")
+        err = capsys.readouterr().err
+        assert err.startswith(f"warning: {cache}: its ") and why in err, err
+        assert err.count("\n") == 1
+        assert err.endswith(f"; rebuilding it from {av1.CITY_MAPS['PIT']}\n")
+        assert city.crop(np.zeros(2), 500.0).lane_segments.keys() == want
+        av1.load_city_map.cache_clear()  # the rebuilt cache is trusted again, silently
+        np.testing.assert_array_equal(av1.load_city_map(maps, "PIT").points, good["points"])
+        assert capsys.readouterr().err == ""
+
+
 def test_the_format_is_detected_and_an_av1_sequence_becomes_a_graph(av1_root, av2_sample_dir):
     assert formats.detect(av2_sample_dir).name == "av2"
     assert formats.detect(av2_sample_dir.parent).name == "av2"
@@ -286,6 +319,33 @@ def test_the_av1_submission_has_the_official_layout(tmp_path):
     with pytest.raises(InputError, match="integers"):
         write_av1_submission(tmp_path / "x.h5", ["a", "b", "c"], traj, prob)
     assert not (tmp_path / "x.h5").exists()
+
+
+def test_the_av1_submission_refuses_bad_values_and_ids_float64_cannot_hold(tmp_path):
+    from hgcrn_jax.errors import InputError
+    from hgcrn_jax.submission import write_av1_submission
+
+    rng = np.random.default_rng(2)
+    traj = rng.normal(size=(2, 6, 30, 2)) * 100 + 3000.0
+    prob = rng.uniform(0.1, 1.0, (2, 6))
+    path = tmp_path / "sub.h5"
+    bad = traj.copy()
+    bad[1, 0, 3, 1] = np.nan
+    with pytest.raises(InputError, match=r"^scenario 12: track 'focal-12' has a non-finite"):
+        write_av1_submission(path, ["7", "12"], bad, prob, ["focal-7", "focal-12"])
+    for value in (0.0, -1.0, np.nan):
+        p = prob.copy()
+        p[0, 5] = value
+        with pytest.raises(InputError, match=r"^scenario 7: track 'AGENT' has probabilities"):
+            write_av1_submission(path, ["7", "12"], traj, p)
+    # 2^53 + 1 would be stored as 2^53; a 400-digit id does not fit a float at all
+    for big in (str(2**53 + 1), "9" * 400):
+        with pytest.raises(InputError, match=r"beyond 2\^53, which the submission's float64"):
+            write_av1_submission(path, ["7", big], traj, prob)
+    assert not list(tmp_path.iterdir())  # nothing written, not even a temporary
+    assert write_av1_submission(path, ["7", str(2**53)], traj, prob) == 2 * 6 * 30
+    with h5py.File(path) as hf:
+        assert set(hf["argoverse_forecasting"][:, 0]) == {7.0, float(2**53)}
 
 
 def _random_city(rng, n_lanes: int) -> av1.CityMap:

@@ -9,6 +9,8 @@ checkpoints, and loading a trained model from it for inference (eval, the API).
     log.jsonl            one row per epoch
     environment.json     library versions, code revision and machine of each training
                          invocation (``provenance``)
+    train.lock           held (``flock``) by the training that writes the run, with its
+                         pid; another training into the same directory is refused
 
 A model folder (``package.py``) holds the same JSON files and, instead of checkpoints,
 ``params.npz``: the best parameters, pickle-free. It loads the same way.
@@ -16,9 +18,12 @@ A model folder (``package.py``) holds the same JSON files and, instead of checkp
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import json
+import os
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -28,11 +33,12 @@ import numpy as np
 import orbax.checkpoint as ocp
 
 from hgcrn_jax import schema
-from hgcrn_jax.checkpoints import checkpoint_managers, close, restore
+from hgcrn_jax.checkpoints import checkpoint_managers, close, restore_newest
 from hgcrn_jax.config import Config
 from hgcrn_jax.errors import (
     CorruptFileError,
     MissingFileError,
+    OutputError,
     SchemaMismatchError,
     UntrustedCodeError,
 )
@@ -46,6 +52,7 @@ CALIBRATION_FILE = "calibration.json"
 BUCKETS_FILE = "buckets.json"
 LOG_FILE = "log.jsonl"
 PARAMS_FILE = "params.npz"
+LOCK_FILE = "train.lock"
 SEP = "/"
 
 
@@ -113,6 +120,36 @@ def read_budgets(run: Path) -> EdgeBudgets:
 
 def load_run_config(run: Path) -> tuple[Config, EdgeBudgets]:
     return read_config(run), read_budgets(run)
+
+
+@contextlib.contextmanager
+def run_lock(run: Path) -> Iterator[None]:
+    """Hold the run directory for one training: an exclusive ``flock`` on its
+    ``train.lock``, released when the block ends or the process dies (the kernel drops
+    the locks of a dead process, so a lock file left behind blocks nothing). A second
+    training into the same directory is refused with an OutputError naming the holder's
+    pid, before it writes anything."""
+    ensure_dir(run)
+    path = Path(run) / LOCK_FILE
+    try:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)
+    except OSError as err:
+        raise OutputError(path, f"cannot open the run's lock ({err.strerror or err})") from err
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "unknown"
+            raise OutputError(
+                run,
+                f"another training is writing this run directory (pid {holder}); "
+                "wait for it to end or use another --run-dir",
+            ) from None
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        yield
+    finally:
+        os.close(fd)  # releases the lock
 
 
 def prepare_run(run: Path, cfg: Config, fit: Callable[[], EdgeBudgets]) -> EdgeBudgets:
@@ -317,8 +354,10 @@ def load_trained(
         if mngr.latest_step() is None:
             raise MissingFileError(run / "checkpoints", "the run has no checkpoint yet")
         state = init_state(cfg, budgets, dummy_batch(cfg, budgets))
-        state, meta = restore(mngr, jax.tree.map(ocp.utils.to_shape_dtype_struct, state))
-        info = {"kind": kind, "step": int(mngr.latest_step()), "meta": dict(meta)}
+        # a training may replace the checkpoint while it is read: the newest is read
+        like = jax.tree.map(ocp.utils.to_shape_dtype_struct, state)
+        step, state, meta = restore_newest(mngr, like)
+        info = {"kind": kind, "step": int(step), "meta": dict(meta)}
     finally:  # orbax's threads must end before the interpreter does
         close(latest, best)
     return LoadedRun(run, cfg, budgets, state["params"], temperature, info, top_mode_temperature)
