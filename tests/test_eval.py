@@ -125,6 +125,18 @@ def test_data_of_another_preset_is_refused(trained_run, av2_sample_dir, tmp_path
     assert "preset 'av2'" in err and "Traceback" not in err
 
 
+def test_a_run_config_nested_too_deep_is_one_line(av2_sample_dir, tmp_path, capsys):
+    from hgcrn_jax import pretrained
+
+    run = tmp_path / "model"
+    shutil.copytree(pretrained.path(), run)
+    (run / "config.json").write_text("[" * 100_000 + "]" * 100_000)
+    assert ev.main(["--checkpoint", str(run), "--data", str(av2_sample_dir)]) == 2
+    err = capsys.readouterr().err
+    assert "config.json: run configuration is not valid JSON (nested too deep)" in err
+    assert err.count("\n") == 1
+
+
 def test_run_without_config_or_checkpoint_is_refused(trained_run, av2_sample_dir, tmp_path, capsys):
     run = tmp_path / "run"
     shutil.copytree(trained_run, run)

@@ -119,6 +119,16 @@ def test_corrupt_map(sample_copy):
     assert p.name in str(info.value)
 
 
+def test_a_map_nested_too_deep_is_a_corrupt_file(sample_copy):
+    """JSON nested 100,000 deep exhausts the parser's recursion: one line naming the
+    file, not a RecursionError."""
+    p = next(sample_copy.glob("*.json"))
+    p.write_text("[" * 100_000 + "]" * 100_000)
+    with pytest.raises(errors.CorruptFileError, match="nested too deep") as info:
+        av2.read_scenario_dir(sample_copy)
+    assert p.name in str(info.value) and "\n" not in str(info.value)
+
+
 def test_missing_focal_track(sample_copy):
     def drop_focal(df):
         return df[df.track_id != "138951"]

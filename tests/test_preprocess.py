@@ -102,6 +102,18 @@ def test_corrupt_input_is_skipped_and_listed(split, tmp_path):
     assert m["skipped"][0]["scenario"] == "scene-2" and bad.name in m["skipped"][0]["reason"]
 
 
+def test_a_map_nested_too_deep_is_skipped_and_the_rest_processed(split, tmp_path, capsys):
+    bad = next((split / "scene-1").glob("*.json"))
+    bad.write_text("[" * 100_000 + "]" * 100_000)
+    out = tmp_path / "p"
+    argv = ["--data", str(split), "--out", str(out), "--preset", "tiny", "--workers", "1"]
+    assert prep.main(argv) == 0
+    m = json.loads((out / "val" / "manifest.json").read_text())
+    assert m["count"] == 4 and [s["scenario"] for s in m["skipped"]] == ["scene-1"]
+    assert bad.name in m["skipped"][0]["reason"] and "nested too deep" in m["skipped"][0]["reason"]
+    assert "skipped scene-1" in capsys.readouterr().err
+
+
 def test_job_array_writes_manifest_when_all_shards_exist(split, tmp_path):
     out = tmp_path / "p"
     assert prep.preprocess_split(split, out, CFG, 2, 1, num_shards=2, shard_index=0) is None

@@ -83,6 +83,8 @@ def _read_json(path: Path, what: str) -> Any:
         raise MissingFileError(path, f"not a training run directory (no {what})")
     try:
         return json.loads(path.read_text())
+    except RecursionError:  # the parser recurses per level of nesting
+        raise CorruptFileError(path, f"{what} is not valid JSON (nested too deep)") from None
     except ValueError as err:
         raise CorruptFileError(path, f"{what} is not valid JSON ({err})") from err
 

@@ -285,6 +285,11 @@ def read_map(path: str | Path) -> LaneMap:
         raise MissingFileError(path, "map JSON is missing")
     try:
         raw = json.loads(path.read_bytes())
+    except RecursionError:  # the parser recurses per level: 100,000 "[" exhaust the stack
+        raise CorruptFileError(path, "cannot parse map (JSON nested too deep)") from None
+    except ValueError as err:
+        raise CorruptFileError(path, f"cannot parse map ({type(err).__name__}: {err})") from err
+    try:
         lanes: dict[int, LaneSegment] = {}
         for key, ls in raw["lane_segments"].items():
             left = _polyline(ls["left_lane_boundary"])
