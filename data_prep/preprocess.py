@@ -303,6 +303,14 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     try:
         cfg = config_from_args(args)
+        for flag in ("shard_size", "workers", "num_shards", "fit_limit"):
+            if getattr(args, flag) < 1:
+                raise ValueError(f"--{flag.replace('_', '-')}={getattr(args, flag)} must be >= 1")
+        if not 0 <= args.shard_index < args.num_shards:
+            raise ValueError(
+                f"--shard-index={args.shard_index} must be in 0..{args.num_shards - 1} "
+                f"(--num-shards={args.num_shards})"
+            )
     except ValueError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

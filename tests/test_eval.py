@@ -137,6 +137,24 @@ def test_a_run_config_nested_too_deep_is_one_line(av2_sample_dir, tmp_path, caps
     assert err.count("\n") == 1
 
 
+def test_a_run_config_with_a_bad_number_is_one_line(av2_sample_dir, tmp_path, capsys):
+    from hgcrn_jax import pretrained
+
+    run = tmp_path / "model"
+    shutil.copytree(pretrained.path(), run)
+    d = json.loads((run / "config.json").read_text())
+    for section, name, value, message in [
+        ("model", "hidden", -5, "model.hidden=-5 must be >= 1"),
+        ("graph", "agent_radius", -1.0, "graph.agent_radius=-1.0 must be > 0"),
+        ("train", "batch_size", 0, "train.batch_size=0 must be >= 1"),
+    ]:
+        bad = {**d, section: {**d[section], name: value}}
+        (run / "config.json").write_text(json.dumps(bad))
+        assert ev.main(["--checkpoint", str(run), "--data", str(av2_sample_dir)]) == 2
+        err = capsys.readouterr().err
+        assert "config.json: " in err and message in err and err.count("\n") == 1, err
+
+
 def test_run_without_config_or_checkpoint_is_refused(trained_run, av2_sample_dir, tmp_path, capsys):
     run = tmp_path / "run"
     shutil.copytree(trained_run, run)

@@ -4,6 +4,7 @@ invariance, shapes, training, checkpoints, resume after kill -9, one compile."""
 from __future__ import annotations
 
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -447,6 +448,95 @@ def test_config_overrides_are_typed():
     assert override(cfg, ["graph.tau=10"]).graph.num_snapshots == 5
     g = GraphConfig(lane_radius=60)
     assert isinstance(g.lane_radius, float) and g == GraphConfig(lane_radius=60.0)
+
+
+def test_every_number_in_the_config_has_a_declared_range():
+    from dataclasses import fields
+
+    from hgcrn_jax.config import BOUNDS, PRESETS
+
+    cfg = preset("av2")
+    for section in ("graph", "model", "train"):
+        for f in fields(getattr(cfg, section)):
+            if str(f.type) in ("int", "float"):
+                assert f"{section}.{f.name}" in BOUNDS, f"{section}.{f.name} has no range"
+    assert set(PRESETS) >= {"av2", "av1", "tiny", "standard"}  # and all were built
+
+
+@pytest.mark.parametrize(
+    "assignment, message",
+    [
+        ("model.hidden=-5", "model.hidden=-5 must be >= 1"),
+        ("model.hidden=100000", "model.hidden=100000 must be <= 4096"),
+        ("model.num_modes=0", "model.num_modes=0 must be >= 1"),
+        ("train.batch_size=0", "train.batch_size=0 must be >= 1"),
+        ("train.batch_size=-4", "train.batch_size=-4 must be >= 1"),
+        ("train.checkpoint_every=0", "train.checkpoint_every=0 must be >= 1"),
+        ("train.seed=4294967296", "train.seed=4294967296 must be <= 4294967295"),
+        ("graph.max_lanes=-1", "graph.max_lanes=-1 must be >= 1"),
+        ("graph.max_e1=0", "graph.max_e1=0 must be >= 1"),
+        ("graph.agent_radius=-1", "graph.agent_radius=-1.0 must be > 0"),
+        ("graph.lane_spacing=0", "graph.lane_spacing=0.0 must be >= 0.1"),
+        ("train.lr=nan", "train.lr=nan must be a finite number"),
+        ("train.lr=0", "train.lr=0.0 must be > 0"),
+        ("train.grad_clip=inf", "train.grad_clip=inf must be a finite number"),
+        ("graph.delta_aa=-inf", "graph.delta_aa=-inf must be a finite number"),
+    ],
+)
+def test_config_numbers_out_of_range_are_refused_naming_the_field(assignment, message):
+    from hgcrn_jax.config import Config
+
+    with pytest.raises(ValueError, match=f"^{re.escape(message)}$"):
+        override(SMALL, [assignment])
+    # the same check for a run's config.json read back
+    key, value = assignment.split("=")
+    section, name = key.split(".")
+    d = SMALL.to_dict()
+    bad = type(d[section][name])(value)  # as json.loads gives it
+    with pytest.raises(ValueError, match=re.escape(message)):
+        Config.from_dict({**d, section: {**d[section], name: bad}})
+
+
+def test_padded_arrays_larger_than_memory_are_refused_before_allocating(monkeypatch):
+    from hgcrn_jax import config, schema
+
+    monkeypatch.setattr(config, "machine_memory", lambda: 2**30)  # a 1 GiB machine
+    allocated = []
+    monkeypatch.setattr(schema, "empty", lambda *a: allocated.append(a))
+    monkeypatch.setattr(schema, "empty_rows", lambda *a: allocated.append(a))
+    with pytest.raises(
+        ValueError,
+        match=r"^graph: the padded arrays of 1 scenario need "
+        r"158\.1 GiB, more than this machine's 1\.0 GiB of memory; lower "
+        r"the budgets \(graph\.max_agents=100000000",
+    ):
+        override(preset("tiny"), ["graph.max_agents=100000000"])
+    need = schema.scenario_bytes(preset("tiny").graph)
+    big = 2**30 // need + 1  # one scenario more than fits
+    with pytest.raises(
+        ValueError,
+        match=rf"^train\.batch_size={big}: the padded arrays of {big} "
+        r"scenarios need 1\.0 GiB",
+    ):
+        override(preset("tiny"), [f"train.batch_size={big}"])
+    assert override(preset("tiny"), [f"train.batch_size={big - 1}"]).train.batch_size == big - 1
+    assert not allocated
+
+
+def test_train_refuses_a_bad_number_in_one_line(tmp_path, capsys):
+    from hgcrn_jax.train import main as train_main
+
+    for flag, value in [
+        ("--set", "model.hidden=-5"),
+        ("--set", "train.lr=nan"),
+        ("--stop-after", "-1"),
+    ]:
+        argv = ["--data", str(tmp_path), "--run-dir", str(tmp_path / "run"), flag, value]
+        assert train_main(argv) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("error: ") and err.count("\n") == 1, err
+        assert (value if flag == "--set" else "--stop-after=-1") in err, err
+    assert not (tmp_path / "run").exists()
 
 
 @pytest.mark.parametrize("kind", ["max_margin", "cross_entropy"])

@@ -358,6 +358,24 @@ def test_preprocess_of_an_empty_folder_is_an_error(tmp_path, capsys):
     assert err.count("\n") == 1 and "Traceback" not in err
 
 
+@pytest.mark.parametrize(
+    "extra, message",
+    [
+        (["--shard-size", "0"], "--shard-size=0 must be >= 1"),
+        (["--num-shards", "0"], "--num-shards=0 must be >= 1"),
+        (["--shard-index", "2", "--num-shards", "2"], "--shard-index=2 must be in 0..1"),
+        (["--set", "graph.agent_radius=-1"], "graph.agent_radius=-1.0 must be > 0"),
+        (["--set", "graph.max_lanes=-1"], "graph.max_lanes=-1 must be >= 1"),
+    ],
+)
+def test_bad_counts_and_sizes_are_one_line_errors(split, tmp_path, capsys, extra, message):
+    out = tmp_path / "p"
+    assert prep.main(["--data", str(split), "--out", str(out), "--preset", "tiny", *extra]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"error: {message}") and err.count("\n") == 1, err
+    assert not out.exists()
+
+
 def test_bad_outputs_and_missing_data_give_one_line_errors(split, tmp_path, capsys):
     rc = prep.main(["--data", str(tmp_path / "nope"), "--out", str(tmp_path / "o")])
     assert rc == 2 and capsys.readouterr().err.startswith(f"error: {tmp_path / 'nope'}: ")

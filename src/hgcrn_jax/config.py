@@ -27,8 +27,11 @@ import dataclasses
 import hashlib
 import json
 import math
+import os
 from dataclasses import dataclass, field, fields, replace
 from typing import Any
+
+from hgcrn_jax import schema
 
 
 @dataclass(frozen=True)
@@ -59,13 +62,20 @@ class GraphConfig:
         return self.num_observed // self.tau
 
     def __post_init__(self) -> None:
-        _check_choices("graph", self)
+        _check_fields("graph", self)
         # snapshots are whole: P = num_observed / tau (AV2 50 / 5 = 10, AV1 20 / 5 = 4)
-        if self.tau < 1 or self.num_observed % self.tau:
+        if self.num_observed % self.tau:
             raise ValueError(
                 f"graph.tau={self.tau} must be a positive divisor of "
                 f"graph.num_observed={self.num_observed} (snapshots of tau steps)"
             )
+        _check_memory(
+            "graph",
+            1,
+            self,
+            f"lower the budgets (graph.max_agents={self.max_agents}, "
+            f"max_lanes={self.max_lanes}, the edge budgets) or the steps",
+        )
 
     @property
     def horizon_s(self) -> float:
@@ -94,6 +104,57 @@ PART_FIELDS = {
 }
 
 
+# the range of every number in the config, (least, most; None: no bound), and whether the
+# least value itself is allowed (">=") or not (">"); every float must also be finite.
+# Where memory follows a number, the padded arrays it plans are checked against this
+# machine's memory (``_check_memory``: the budgets, the steps, the batch); the caps here
+# bound the rest far above any recipe: the model's width, depth and modes, the lane
+# spacing (the lane pieces of a map are resampled at it before the budget cuts them),
+# the int32 indices of the budgets, and the seed (jax keeps 32 bits of it)
+_I32 = 2**31 - 1
+BOUNDS: dict[str, tuple[str, float, float | None]] = {
+    "graph.num_observed": (">=", 1, None),
+    "graph.num_future": (">=", 1, None),
+    "graph.tau": (">=", 1, None),
+    "graph.agent_radius": (">", 0, None),
+    "graph.lane_radius": (">", 0, None),
+    "graph.lane_spacing": (">=", 0.1, None),
+    "graph.k_nearest": (">=", 1, None),
+    "graph.min_depth": (">=", 0, None),
+    "graph.depth_cap_speed": (">", 0, 1000.0),
+    "graph.delta_aa": (">=", 0, None),
+    "graph.max_agents": (">=", 1, _I32),
+    "graph.max_lanes": (">=", 1, _I32),
+    "graph.max_e0": (">=", 1, _I32),
+    "graph.max_e1": (">=", 1, _I32),
+    "graph.max_e3": (">=", 1, _I32),
+    "graph.max_map_edges": (">=", 1, _I32),
+    "model.hidden": (">=", 1, 4096),
+    "model.num_gcm_layers": (">=", 0, 64),
+    "model.num_modes": (">=", 1, 64),
+    "model.map_layers": (">=", 0, 64),
+    "model.lane_candidates": (">=", 0, None),
+    "train.batch_size": (">=", 1, None),
+    "train.epochs": (">=", 1, None),
+    "train.lr": (">", 0, None),
+    "train.lr_end": (">=", 0, None),
+    "train.warmup_steps": (">=", 0, None),
+    "train.weight_decay": (">=", 0, None),
+    "train.grad_clip": (">", 0, None),
+    "train.lambda_goal": (">=", 0, None),
+    "train.lambda_reg": (">=", 0, None),
+    "train.lambda_score": (">=", 0, None),
+    "train.lambda_road": (">=", 0, None),
+    "train.score_margin": (">=", 0, None),
+    "train.seed": (">=", 0, 2**32 - 1),
+    "train.checkpoint_every": (">=", 1, None),
+    "train.max_steps": (">=", 0, None),
+    "train.eval_max_batches": (">=", 0, None),
+    "train.shuffle_shards": (">=", 1, None),
+    "train.budget_scenes": (">=", 1, None),
+    "train.devices": (">=", 0, None),
+}
+
 _TYPES = {"str": (str,), "int": (int,), "float": (float, int), "bool": (bool,)}
 
 
@@ -110,15 +171,45 @@ def _check_types(section: str, obj: object) -> None:
             object.__setattr__(obj, f.name, float(v))
 
 
-def _check_choices(section: str, obj: object) -> None:
-    """Reject an unknown named choice when the config is built, not deep in a run."""
+def _check_fields(section: str, obj: object) -> None:
+    """Reject a value of the wrong type, an unknown named choice, a non-finite float or a
+    number out of its range (``BOUNDS``) when the config is built, not deep in a run: the
+    same for --set, a preset and a run's config.json read back."""
     _check_types(section, obj)
     for f in fields(obj):
-        allowed = CHOICES.get(f"{section}.{f.name}")
-        if allowed is not None and getattr(obj, f.name) not in allowed:
-            raise ValueError(
-                f"{section}.{f.name}={getattr(obj, f.name)!r} is not one of {list(allowed)}"
-            )
+        key, v = f"{section}.{f.name}", getattr(obj, f.name)
+        allowed = CHOICES.get(key)
+        if allowed is not None and v not in allowed:
+            raise ValueError(f"{key}={v!r} is not one of {list(allowed)}")
+        if isinstance(v, float) and not math.isfinite(v):
+            raise ValueError(f"{key}={v!r} must be a finite number")
+        if key in BOUNDS:
+            op, least, most = BOUNDS[key]
+            if v < least or op == ">" and v == least:
+                raise ValueError(f"{key}={v!r} must be {op} {least}")
+            if most is not None and v > most:
+                raise ValueError(f"{key}={v!r} must be <= {most}")
+
+
+def machine_memory() -> int | None:
+    """This machine's physical memory in bytes (None where the system does not say)."""
+    try:
+        return os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (AttributeError, ValueError, OSError):
+        return None
+
+
+def _check_memory(what: str, scenes: int, graph: GraphConfig, advice: str) -> None:
+    """Refuse a config whose padded arrays of ``scenes`` scenarios (the schema's shapes)
+    exceed this machine's memory, before anything is allocated."""
+    have = machine_memory()
+    need = scenes * schema.scenario_bytes(graph)
+    if have is not None and need > have:
+        raise ValueError(
+            f"{what}: the padded arrays of {scenes} scenario{'s' * (scenes > 1)} need "
+            f"{need / 2**30:.1f} GiB, more than this machine's {have / 2**30:.1f} GiB of "
+            f"memory; {advice}"
+        )
 
 
 @dataclass(frozen=True)
@@ -160,9 +251,7 @@ class ModelConfig:
     dtype: str = "float32"
 
     def __post_init__(self) -> None:
-        _check_choices("model", self)
-        if self.lane_candidates < 0:
-            raise ValueError(f"model.lane_candidates={self.lane_candidates} must be >= 0")
+        _check_fields("model", self)
         # switches that would be silently ignored by the variant asked for
         if not self.dynamic and not self.recurrent:
             raise ValueError(
@@ -214,7 +303,7 @@ class TrainConfig:
     devices: int = 0
 
     def __post_init__(self) -> None:
-        _check_choices("train", self)
+        _check_fields("train", self)
 
 
 def graph_settings_hash(graph: GraphConfig) -> str:
@@ -232,6 +321,12 @@ class Config:
     # modules or .py files that register parts of the user's own (model.registry); a
     # run directory keeps copies of the files, so its model can always be rebuilt
     plugins: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        t = self.train
+        _check_memory(
+            f"train.batch_size={t.batch_size}", t.batch_size, self.graph, "use a smaller batch"
+        )
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

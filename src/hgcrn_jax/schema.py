@@ -26,12 +26,16 @@ map back to the city frame: city = R(rotation) @ local + origin.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from hgcrn_jax.config import GraphConfig, graph_settings_hash
 from hgcrn_jax.errors import SchemaMismatchError
+
+if TYPE_CHECKING:  # config imports this module: it validates sizes by the schema's shapes
+    from hgcrn_jax.config import GraphConfig
 
 SCHEMA_VERSION = 2
 AGENT_STATE_DIM = 6  # x, y, vx, vy, cos(heading), sin(heading)
@@ -94,6 +98,8 @@ def build_id(cfg: GraphConfig) -> str:
     """What arrays built with ``cfg`` by this code carry in ``build_id``: the schema version
     and a hash of the graph settings. Arrays with another build id came from other code or
     other settings and must not be fed to a model of this configuration."""
+    from hgcrn_jax.config import graph_settings_hash
+
     return f"v{SCHEMA_VERSION}-{graph_settings_hash(cfg)}"
 
 
@@ -135,6 +141,12 @@ def shapes(cfg: GraphConfig) -> dict[str, tuple[tuple[int, ...], np.dtype]]:
         )
         for name, f in FIELDS.items()
     }
+
+
+def scenario_bytes(cfg: GraphConfig) -> int:
+    """Bytes of one padded scenario's arrays at ``cfg``'s shapes (``str`` fields at their
+    narrowest): what a shard, a batch or a model input holds per scenario."""
+    return sum(math.prod(shape) * dtype.itemsize for shape, dtype in shapes(cfg).values())
 
 
 def empty(cfg: GraphConfig) -> dict[str, np.ndarray]:

@@ -58,6 +58,8 @@ def main(argv: list[str] | None = None) -> int:
         cluster = Cluster.from_args(args.coordinator, args.num_processes, args.process_id)
         distributed.initialize(cluster)
         cfg = config_from_args(args)
+        if args.stop_after < 0:
+            raise ValueError(f"--stop-after={args.stop_after} must be >= 0 (0: no stop)")
         if not args.data.is_dir():
             raise MissingFileError(args.data, "data directory does not exist")
         final = train(cfg, args.data, args.run_dir, stop_after=args.stop_after)
