@@ -4,6 +4,7 @@ and the loader runs without the model, training or Flax code."""
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 import zipfile
@@ -11,7 +12,7 @@ import zipfile
 import numpy as np
 import pytest
 
-from hgcrn_jax.errors import CorruptFileError
+from hgcrn_jax.errors import CorruptFileError, SchemaMismatchError
 from hgcrn_jax.export import main as export_main
 from hgcrn_jax.serving import load_artifact
 
@@ -89,3 +90,188 @@ def test_what_is_not_an_artifact_is_refused(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "run directory does not exist" in err and err.count("\n") == 1
     assert not out.exists()
+
+
+@pytest.fixture(scope="module")
+def toy_artifact(tmp_path_factory):
+    """A small artifact in the real format, written by the exporter's own writer: the tiny
+    preset's configuration, one padding bucket, and for the model a stand-in program
+    (constant forecasts from two parameters), so the loader's checks run without a
+    trained run. Tests tamper with copies of it."""
+    import jax
+    import jax.numpy as jnp
+
+    from hgcrn_jax import schema
+    from hgcrn_jax.config import preset
+    from hgcrn_jax.export import write_artifact
+    from hgcrn_jax.pipeline import full_budgets
+    from hgcrn_jax.serving import ARTIFACT_VERSION, single_scene_inputs
+
+    cfg = preset("tiny")
+    g, K = cfg.graph, cfg.model.num_modes
+    bucket = full_budgets(schema.empty_rows(g, 1), 1)
+    flat = {"params/w": np.ones(3, np.float32), "params/b": np.zeros((2, 2), np.float32)}
+
+    def forecast(p, inputs):
+        A = inputs["agent_mask"].shape[-1]
+        traj = jnp.zeros((1, A, K, g.num_future, 2)) + p["params/w"].sum() + p["params/b"].sum()
+        return traj, jnp.zeros((1, A, K))
+
+    spec = jax.tree.map(
+        lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype), (flat, single_scene_inputs(g, bucket))
+    )
+    program = jax.export.export(jax.jit(forecast), platforms=("cpu",))(*spec)
+    info = {
+        "version": ARTIFACT_VERSION,
+        "temperature": 1.5,
+        "top_mode_temperature": 1.1,
+        "buckets": [bucket.__dict__],
+    }
+    art = tmp_path_factory.mktemp("artifact") / "toy.hgcrn"
+    write_artifact(art, [bytes(program.serialize())], flat, cfg.to_dict(), info)
+    return art
+
+
+def _members(art) -> dict[str, bytes]:
+    with zipfile.ZipFile(art) as z:
+        return {n: z.read(n) for n in z.namelist()}
+
+
+def _rewrite(art, out, changes: dict, info: dict | None = None, checksums: bool = True):
+    """``art`` with members replaced (None: removed) and artifact.json updated by ``info``;
+    its checksums recomputed (``checksums``): a consistent artifact with wrong contents."""
+    from hgcrn_jax.serving import member_checksums
+
+    members = {**_members(art), **changes}
+    members = {n: b for n, b in members.items() if b is not None}
+    meta = {**json.loads(members.pop("artifact.json")), **(info or {})}
+    if checksums:
+        meta["checksums"] = member_checksums(members)
+    with zipfile.ZipFile(out, "w", zipfile.ZIP_DEFLATED) as z:
+        for name, blob in members.items():
+            z.writestr(name, blob)
+        z.writestr("artifact.json", json.dumps(meta))
+    return out
+
+
+def _npz(**arrays) -> bytes:
+    import io
+
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    return buf.getvalue()
+
+
+def _refused(art, match: str) -> str:
+    with pytest.raises(CorruptFileError, match=match) as info:
+        load_artifact(art)
+    msg = str(info.value)
+    assert msg.startswith(f"{art}: ") and "\n" not in msg, msg
+    return msg
+
+
+def test_the_artifact_records_the_checksums_of_its_members_and_loads(toy_artifact):
+    from hgcrn_jax import schema
+    from hgcrn_jax.serving import member_checksums
+
+    members = _members(toy_artifact)
+    info = json.loads(members.pop("artifact.json"))
+    assert info["checksums"] == member_checksums(members)
+    assert sorted(info["checksums"]) == ["config.json", "forecast_0.stablehlo", "params.npz"]
+    fc = load_artifact(toy_artifact)
+    assert (fc.temperature, fc.top_mode_temperature) == (1.5, 1.1)
+    traj, prob = fc.predict_arrays(schema.empty(fc.cfg.graph))
+    assert np.all(traj == 3.0) and np.allclose(prob, 1 / fc.cfg.model.num_modes)
+
+
+def test_flipped_bytes_inside_the_artifact_are_a_corrupt_file(toy_artifact, tmp_path):
+    with zipfile.ZipFile(toy_artifact) as z:
+        zi = z.getinfo("params.npz")
+    data = bytearray(toy_artifact.read_bytes())
+    start = zi.header_offset + 30 + len(zi.filename.encode()) + len(zi.extra)
+    for i in range(start + 10, start + zi.compress_size - 10, 7):  # inside its deflate data
+        data[i] ^= 0xFF
+    flipped = tmp_path / "flipped.hgcrn"
+    flipped.write_bytes(bytes(data))
+    _refused(flipped, "not a forecasting artifact")
+    # a member changed in a way the zip's CRC cannot see: its sha256 no longer matches
+    other = _npz(**{"params/w": np.full(3, 2.0, np.float32), "params/b": np.zeros((2, 2))})
+    changed = _rewrite(
+        toy_artifact, tmp_path / "changed.hgcrn", {"params.npz": other}, checksums=False
+    )
+    _refused(changed, "params.npz is damaged: its sha256 is not the one artifact.json records")
+    info = {"checksums": None}
+    bare = _rewrite(toy_artifact, tmp_path / "bare.hgcrn", {}, info=info, checksums=False)
+    _refused(bare, "artifact.json records no checksums")
+
+
+@pytest.mark.parametrize(
+    "key, value",
+    [
+        ("temperature", "abc"),
+        ("temperature", 0.0),
+        ("temperature", -1.0),
+        ("temperature", float("nan")),
+        ("temperature", float("inf")),
+        ("temperature", True),
+        ("temperature", None),
+        ("top_mode_temperature", 0.0),
+        ("top_mode_temperature", "abc"),
+    ],
+)
+def test_temperatures_must_be_finite_and_positive(toy_artifact, tmp_path, key, value):
+    bad = _rewrite(toy_artifact, tmp_path / "t.hgcrn", {}, info={key: value})
+    _refused(bad, f"artifact.json: {key} {re.escape(repr(value))} is not a finite number above 0")
+
+
+def test_parameters_that_do_not_fit_the_programs_are_refused_at_load(toy_artifact, tmp_path):
+    w, b = np.ones(3, np.float32), np.zeros((2, 2), np.float32)
+    cases = [
+        (
+            {"params/w": w},
+            r"params.npz: the parameters do not fit forecast_0.stablehlo "
+            r"\(missing \['params/b'\], unexpected \[\]\)",
+        ),
+        ({"params/w": w, "params/b": b, "params/c": w}, r"unexpected \['params/c'\]"),
+        (
+            {"params/w": np.ones(4, np.float32), "params/b": b},
+            r"params.npz: params/w of the parameters is float32\(4,\), forecast_0.stablehlo takes "
+            r"float32\(3,\)",
+        ),
+        (
+            {"params/w": w.astype(np.int32), "params/b": b},
+            r"params/w of the parameters is int32\(3,\)",
+        ),
+    ]
+    for arrays, match in cases:
+        bad = _rewrite(toy_artifact, tmp_path / "p.hgcrn", {"params.npz": _npz(**arrays)})
+        _refused(bad, match)
+
+
+def test_a_configuration_the_programs_do_not_take_is_refused_at_load(toy_artifact, tmp_path):
+    cfg = json.loads(_members(toy_artifact)["config.json"])
+    cfg["graph"]["max_agents"] += 1  # the program takes the exported agent slots
+    bad = _rewrite(toy_artifact, tmp_path / "c.hgcrn", {"config.json": json.dumps(cfg).encode()})
+    _refused(
+        bad,
+        r"config.json: agent_category of the inputs its graph settings build is int8\(1, 49\), "
+        r"forecast_0.stablehlo takes int8\(1, 48\)",
+    )
+    cfg["graph"]["max_agents"] = -5
+    bad = _rewrite(toy_artifact, tmp_path / "c.hgcrn", {"config.json": json.dumps(cfg).encode()})
+    _refused(bad, r"graph.max_agents=-5 must be >= 1")
+
+
+def test_an_artifact_of_the_version_before_checksums_still_loads(toy_artifact, tmp_path):
+    old = _rewrite(
+        toy_artifact,
+        tmp_path / "v4.hgcrn",
+        {},
+        info={"version": 4, "checksums": None},
+        checksums=False,
+    )
+    meta = json.loads(_members(old)["artifact.json"])
+    assert meta["version"] == 4 and meta["checksums"] is None
+    assert load_artifact(old).temperature == 1.5
+    with pytest.raises(SchemaMismatchError, match="artifact version 3, this code reads 4, 5"):
+        load_artifact(_rewrite(toy_artifact, tmp_path / "v3.hgcrn", {}, info={"version": 3}))

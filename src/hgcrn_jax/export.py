@@ -16,7 +16,8 @@ Artifact (zip, ``ARTIFACT_VERSION``):
                          per-scenario budgets for a run without buckets)
     params.npz           the parameters, {"a/b/c": array}, pickle-free
     config.json          the run's full Config (the graph settings rebuild its arrays)
-    artifact.json        version, temperatures, platforms, jax version, buckets, origin
+    artifact.json        version, temperatures, platforms, jax version, buckets, origin,
+                         and the sha256 of every other member (checked at load)
 """
 
 from __future__ import annotations
@@ -37,7 +38,13 @@ from hgcrn_jax.errors import MissingFileError, UserError
 from hgcrn_jax.fsutil import check_output_file, write_bytes_atomic
 from hgcrn_jax.pipeline import full_budgets
 from hgcrn_jax.runs import flatten
-from hgcrn_jax.serving import ARTIFACT_VERSION, FILES, PROGRAM, single_scene_inputs
+from hgcrn_jax.serving import (
+    ARTIFACT_VERSION,
+    FILES,
+    PROGRAM,
+    member_checksums,
+    single_scene_inputs,
+)
 
 PLATFORMS = ("cpu", "cuda")
 
@@ -79,14 +86,26 @@ def export(run: Path, out: Path, platforms: tuple[str, ...] = PLATFORMS) -> dict
         "parameters": int(sum(v.size for v in flat.values())),
         "buckets": [b.__dict__ for b in buckets],
     }
+    blobs = [bytes(exported.serialize()) for exported in programs]
+    return write_artifact(out, blobs, flat, m.cfg.to_dict(), info)
+
+
+def write_artifact(
+    out: Path, programs: list[bytes], flat: dict[str, np.ndarray], config: dict, info: dict
+) -> dict:
+    """Write the artifact zip of serialised ``programs`` (one per bucket), parameters
+    ``flat`` and ``config``; its artifact.json is ``info`` with the sha256 of every other
+    member (``checksums``), which ``serving.load_artifact`` verifies. Returns that."""
     params = io.BytesIO()
     np.savez(params, **flat)
+    members = {PROGRAM.format(i): blob for i, blob in enumerate(programs)}
+    members[FILES["params"]] = params.getvalue()
+    members[FILES["config"]] = json.dumps(config, indent=1).encode()
+    info = {**info, "checksums": member_checksums(members)}
     buf = io.BytesIO()
     with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED) as z:
-        for i, exported in enumerate(programs):
-            z.writestr(PROGRAM.format(i), bytes(exported.serialize()))
-        z.writestr(FILES["params"], params.getvalue())
-        z.writestr(FILES["config"], json.dumps(m.cfg.to_dict(), indent=1))
+        for name, blob in members.items():
+            z.writestr(name, blob)
         z.writestr(FILES["info"], json.dumps(info, indent=1))
     write_bytes_atomic(out, buf.getvalue())
     return info
