@@ -127,6 +127,18 @@ def test_corrupt_input_is_skipped_and_listed(split, tmp_path):
     assert m["skipped"][0]["scenario"] == "scene-2" and bad.name in m["skipped"][0]["reason"]
 
 
+def test_a_map_nested_too_deep_is_skipped_and_the_rest_processed(split, tmp_path, capsys):
+    bad = next((split / "scene-1").glob("*.json"))
+    bad.write_text("[" * 100_000 + "]" * 100_000)
+    out = tmp_path / "p"
+    argv = ["--data", str(split), "--out", str(out), "--preset", "tiny", "--workers", "1"]
+    assert prep.main(argv) == 0
+    m = json.loads((out / "val" / "manifest.json").read_text())
+    assert m["count"] == 4 and [s["scenario"] for s in m["skipped"]] == ["scene-1"]
+    assert bad.name in m["skipped"][0]["reason"] and "nested too deep" in m["skipped"][0]["reason"]
+    assert "skipped scene-1" in capsys.readouterr().err
+
+
 def test_job_array_writes_manifest_when_all_shards_exist(split, tmp_path):
     out = tmp_path / "p"
     assert prep.preprocess_split(split, out, CFG, 2, 1, num_shards=2, shard_index=0) is None
@@ -369,6 +381,24 @@ def test_preprocess_of_an_empty_folder_is_an_error(tmp_path, capsys):
     err = capsys.readouterr().err
     assert rc == 2 and "neither AV2 scenario folders nor AV1 sequence CSVs" in err
     assert err.count("\n") == 1 and "Traceback" not in err
+
+
+@pytest.mark.parametrize(
+    "extra, message",
+    [
+        (["--shard-size", "0"], "--shard-size=0 must be >= 1"),
+        (["--num-shards", "0"], "--num-shards=0 must be >= 1"),
+        (["--shard-index", "2", "--num-shards", "2"], "--shard-index=2 must be in 0..1"),
+        (["--set", "graph.agent_radius=-1"], "graph.agent_radius=-1.0 must be > 0"),
+        (["--set", "graph.max_lanes=-1"], "graph.max_lanes=-1 must be >= 1"),
+    ],
+)
+def test_bad_counts_and_sizes_are_one_line_errors(split, tmp_path, capsys, extra, message):
+    out = tmp_path / "p"
+    assert prep.main(["--data", str(split), "--out", str(out), "--preset", "tiny", *extra]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"error: {message}") and err.count("\n") == 1, err
+    assert not out.exists()
 
 
 def test_bad_outputs_and_missing_data_give_one_line_errors(split, tmp_path, capsys):
