@@ -88,3 +88,23 @@ def test_eval_without_a_checkpoint_uses_the_shipped_model(
     p = json.loads(out.read_text())
     assert p["top_mode"] == "probability"
     assert p["metrics"]["model/focal"]["minFDE@6"] == m["minFDE@6"]
+
+
+def test_forecast_scenario_takes_a_scene_in_memory(shipped, tmp_path):
+    # the scene of a behaviour case, in memory and as the AV2 folder it writes: the same
+    # forecasts, by track id, in city coordinates
+    from hgcrn_jax import behaviour
+    from hgcrn_jax.io import av2
+
+    case = behaviour.parked()
+    scen, lmap = case.scenario, case.lane_map
+    mem = shipped.forecast_scenario(scen, lmap)
+    assert set(mem) == {t for t, c in zip(scen.track_ids, scen.categories) if c >= 2}
+    av2.write_scenario_dir(scen, lmap, tmp_path)
+    disk = shipped.forecast(tmp_path / scen.scenario_id)
+    assert set(disk) == set(mem)
+    for tid, (traj, prob) in mem.items():
+        assert traj.shape == (6, 60, 2) and np.isclose(prob.sum(), 1.0)
+        np.testing.assert_allclose(disk[tid][0], traj, atol=1e-2)
+    everyone = shipped.forecast_scenario(scen, lmap, all_agents=True)
+    assert set(everyone) == set(scen.track_ids)

@@ -20,6 +20,7 @@ from hgcrn_jax.evaluation import probabilities
 from hgcrn_jax.graph.build import build_graph
 from hgcrn_jax.io.formats import read_any
 from hgcrn_jax.pipeline import full_budgets, pack, pick_bucket
+from hgcrn_jax.scenario import LaneMap, Scenario
 from hgcrn_jax.submission import to_city
 
 
@@ -76,8 +77,15 @@ class Forecaster:
         ``all_agents``) of a raw scenario, in city coordinates: an AV2 scenario directory,
         or an AV1 sequence CSV (its city map found as ``io.av1.find_maps_dir`` says)."""
         scen, lmap = read_any(scenario_dir)
-        arrays, _ = build_graph(scen, lmap, self.cfg.graph, source=str(scenario_dir))
-        traj, prob = self.predict_arrays(arrays, str(scenario_dir))
+        return self.forecast_scenario(scen, lmap, all_agents, str(scenario_dir))
+
+    def forecast_scenario(
+        self, scen: Scenario, lmap: LaneMap, all_agents: bool = False, source: str = "<scenario>"
+    ) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+        """``forecast`` of a scenario and its map already in memory (``scenario.Scenario``,
+        ``scenario.LaneMap``): the same forecasts, by track id, in city coordinates."""
+        arrays, _ = build_graph(scen, lmap, self.cfg.graph, source=source)
+        traj, prob = self.predict_arrays(arrays, source)
         city = to_city(traj[None], arrays["origin"][None], arrays["rotation"][None])[0]
         keep = arrays["agent_mask"] & arrays["agent_valid"][-1]
         if not all_agents:
