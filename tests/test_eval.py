@@ -354,3 +354,35 @@ def test_a_packaged_model_loads_and_forecasts_like_its_run(trained_run, av2_samp
         )
         == 0
     )
+
+
+def test_the_figure_holds_the_truth_and_every_mode_of_a_fast_agent(tmp_path, monkeypatch):
+    """A car at 25 m/s drives 150 m in the 6 s (its history 122 m behind), and one mode
+    ends 80 m to its side: the view holds every plotted truth and mode point, as the
+    fixed 60 m view around the car did not."""
+    from hgcrn_jax import behaviour, viz
+
+    case = behaviour.free_road(25.0)
+    scen, lmap = case.scenario, case.lane_map
+    truth = behaviour.ground_truth(case)  # (60, 2) city frame
+    modes = np.stack([truth + k * 3.0 for k in range(6)])
+    modes[5, :, 1] += np.linspace(0.0, 80.0, 60)
+    limits = {}
+
+    def keep_limits(fig, path, dpi=None):
+        ax = fig.axes[0]
+        limits["x"], limits["y"] = ax.get_xlim(), ax.get_ylim()
+        return save(fig, path, dpi)
+
+    save = viz.save_figure
+    monkeypatch.setattr(viz, "save_figure", keep_limits)
+    png = viz.plot_scenario(scen, lmap, modes, np.full(6, 1 / 6), tmp_path / "fast.png")
+    assert png.is_file() and _png_size(png) == (int(FIG_INCHES * DPI), int(FIG_INCHES * DPI))
+    shown = np.concatenate([truth, modes.reshape(-1, 2), scen.positions[0, :50]])
+    (x0, x1), (y0, y1) = limits["x"], limits["y"]
+    assert (shown[:, 0] > x0).all() and (shown[:, 0] < x1).all()
+    assert (shown[:, 1] > y0).all() and (shown[:, 1] < y1).all()
+    assert np.isclose(x1 - x0, y1 - y0)  # still square: metres are metres both ways
+    # a slow agent keeps the 60 m view around where it is now
+    (x0, x1), (y0, y1) = viz.view_bounds(np.array([[1.0, 2.0], [20.0, 5.0]]), [0.0, 0.0], 60.0)
+    assert (x0, x1, y0, y1) == (-60.0, 60.0, -60.0, 60.0)

@@ -16,6 +16,7 @@ from hgcrn_jax.scenario import LaneMap, Scenario  # noqa: E402
 
 FIG_INCHES = 8.0
 DPI = 100  # 800 x 800 pixels
+VIEW_MARGIN = 5.0  # metres kept around the outermost point of the forecast or truth
 
 
 def plot_scenario(
@@ -67,9 +68,10 @@ def plot_scenario(
             zorder=6,
         )
     ax.plot([], [], color="tab:red", label="forecasts (star size: confidence)")
-    center = hist[-1]
-    ax.set_xlim(center[0] - view_radius, center[0] + view_radius)
-    ax.set_ylim(center[1] - view_radius, center[1] + view_radius)
+    shown = np.concatenate([hist, fut, np.asarray(forecasts, float)[..., :2].reshape(-1, 2)])
+    (x0, x1), (y0, y1) = view_bounds(shown, hist[-1], view_radius)
+    ax.set_xlim(x0, x1)
+    ax.set_ylim(y0, y1)
     ax.set_aspect("equal")
     ax.legend(loc="lower left", fontsize=8)
     title = f"{scen.scenario_id} ({scen.city})"
@@ -78,6 +80,24 @@ def plot_scenario(
     ax.set_title(title, fontsize=9)
     fig.tight_layout()
     return save_figure(fig, path, dpi=DPI)
+
+
+def view_bounds(
+    points: np.ndarray, center: np.ndarray, view_radius: float, margin: float = VIEW_MARGIN
+) -> tuple[tuple[float, float], tuple[float, float]]:
+    """The square view ((x0, x1), (y0, y1)) of a figure: ``view_radius`` around ``center``
+    (the focal agent now) where that holds every point (N, 2) of the focal agent's
+    history, truth and forecasts with ``margin`` to spare; otherwise the smallest square
+    that does, centred on them (a fast agent's truth and far modes run past 60 m)."""
+    pts = np.asarray(points, float).reshape(-1, 2)
+    pts = pts[np.isfinite(pts).all(1)]
+    c = np.asarray(center, float)
+    if len(pts):
+        lo, hi = pts.min(0) - margin, pts.max(0) + margin
+        if (lo < c - view_radius).any() or (hi > c + view_radius).any():
+            c = (lo + hi) / 2
+            view_radius = max(view_radius, float((hi - lo).max()) / 2)
+    return (c[0] - view_radius, c[0] + view_radius), (c[1] - view_radius, c[1] + view_radius)
 
 
 def save_figure(fig, path: str | Path, dpi: float | None = None) -> Path:
