@@ -17,7 +17,7 @@ export PYTHONUNBUFFERED := 1
 export GLIBC_TUNABLES ?= glibc.malloc.hugetlb=1
 
 .PHONY: install data data-check preprocess train eval test lint bench bench-preprocess clean \
-	standard quality realism sweep
+	standard quality realism sweep behaviour
 
 install: $(STAMP)
 
@@ -74,6 +74,11 @@ realism: $(DATA)/test/manifest.json | $(STAMP)
 	$(BIN)/python -m experiments.data_realism --data $(DATA)/val --real ../shared/data/av2 \
 		--before experiments/results/data_realism_before.json \
 		--label "embedded now (EIDM, roadside, mined)" --out experiments/results/data_realism
+
+# The behaviour suite (experiments/results/behaviour.*): hand-made scenes for the shipped
+# model and the default recipe's seeds in runs/quality that exist; BEHAVIOUR_ARGS="--runs DIR..."
+behaviour: | $(STAMP)
+	$(BIN)/python -m experiments.behaviour $(BEHAVIOUR_ARGS)
 
 # The paper's ablations and the self-ensemble: make sweep SWEEP=modeling|components|ensemble
 SWEEP ?= modeling

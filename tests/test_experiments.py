@@ -398,3 +398,24 @@ def test_the_quick_ensemble_sweep_reports_its_gain_and_reuses_a_kept_member(
     assert again.split("### self-ensemble")[1] == md.split("### self-ensemble")[1]
     assert not (runs / "ensemble-quick" / "member-1-s0").exists()
     assert stamps == {p: p.stat().st_mtime_ns for p in runs.rglob("sweep_result.json")}
+
+
+def test_the_behaviour_table_has_a_row_per_case_check_and_model(tmp_path, capsys):
+    from experiments.behaviour import REFERENCE
+    from experiments.behaviour import main as behaviour_main
+    from hgcrn_jax.behaviour import suite
+
+    out = tmp_path / "behaviour"
+    assert behaviour_main(["--no-shipped", "--runs", "--out", str(out)]) == 0
+    res = json.loads(out.with_suffix(".json").read_text())
+    checks = [(c.name, ch.name) for c in suite() for ch in c.checks]
+    assert [(r["case"], r["check"]) for r in res["rows"]] == checks
+    assert res["models"] == [REFERENCE] and all(r["model"] == REFERENCE for r in res["rows"])
+    md = out.with_suffix(".md").read_text()
+    assert "| braking_12_2 | top mode stop point | constant velocity (reference) |" in md
+    assert "**FAIL**" in md and "| pass |" in md
+    # a run folder that is not there: one line, exit 2
+    missing = tmp_path / "nope"
+    assert behaviour_main(["--no-shipped", "--runs", str(missing), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: ") and str(missing) in err[0]

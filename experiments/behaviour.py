@@ -1,0 +1,154 @@
+"""The behaviour suite over trained models: hand-made scenes whose right answer the
+history and the map alone decide (``hgcrn_jax.behaviour``: a free road at 5-25 m/s, a
+junction ahead, braking, a parked car, a slower leader), each check with its tolerance,
+for the shipped ``standard`` model, every run or model folder of ``--runs`` (by default
+the default recipe's seeds in runs/quality, those that exist) and constant velocity as a
+reference.
+
+    python -m experiments.behaviour [--runs runs/quality/lane_candidates-s0 ...]
+
+Writes ``experiments/results/behaviour.md`` and ``.json`` (``--out``); ``--plot-dir``
+draws each case's forecast per model, ``--scenes`` writes the scenes as AV2 scenario
+folders (``eval --data`` reads them).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from dataclasses import asdict, replace
+from pathlib import Path
+
+from experiments.quality import DEFAULT_ROW
+from hgcrn_jax import behaviour as bh
+from hgcrn_jax.checkpoints import quiet_checkpoint_logs
+from hgcrn_jax.errors import UserError
+from hgcrn_jax.fsutil import write_bytes_atomic, write_json_atomic
+
+REFERENCE = "constant velocity (reference)"
+SHIPPED = "shipped standard"
+DEFAULT_RUNS = tuple(Path("runs/quality") / f"{DEFAULT_ROW}-s{s}" for s in (0, 1, 2))
+
+
+def forecasters(runs: list[Path], shipped: bool) -> list[tuple[str, object]]:
+    """(label, forecast(scenario, lane_map)) of constant velocity and each model."""
+    from hgcrn_jax.api import Forecaster
+
+    out = [(REFERENCE, bh.constant_velocity_forecasts)]
+    models = ([(SHIPPED, Forecaster.pretrained())] if shipped else []) + [
+        (str(r), Forecaster.from_run(r)) for r in runs
+    ]
+    for label, fc in models:
+        out.append((label, lambda s, m, fc=fc: fc.forecast_scenario(s, m, all_agents=True)))
+    return out
+
+
+def _fmt(x: float) -> str:
+    return "off every exit lane" if math.isnan(x) else f"{x:.2f}"
+
+
+def table(rows: list[dict], labels: list[str]) -> list[str]:
+    lines = [
+        "| case | check | model | measured | tolerance | pass |",
+        "|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r['case']} | {r['check']} | {r['model']} | {_fmt(r['measured'])} | "
+            f"{r['tolerance']} | {'pass' if r['passed'] else '**FAIL**'} |"
+        )
+    summary = ["| model | checks passed | cases passed | failed cases |", "|---|---|---|---|"]
+    for label in labels:
+        mine = [r for r in rows if r["model"] == label]
+        cases = list(dict.fromkeys(r["case"] for r in mine))
+        failed = [c for c in cases if not all(r["passed"] for r in mine if r["case"] == c)]
+        summary.append(
+            f"| {label} | {sum(r['passed'] for r in mine)} / {len(mine)} | "
+            f"{len(cases) - len(failed)} / {len(cases)} | {', '.join(failed) or '-'} |"
+        )
+    quantities = ["| check | measured quantity |", "|---|---|"]
+    for check, q in dict.fromkeys((r["check"], r["quantity"]) for r in rows):
+        quantities.append(f"| {check} | {q} |")
+    return [*summary, "", *quantities, "", *lines]
+
+
+def _plot(case: bh.Case, traj, prob, label: str, outcomes, plot_dir: Path) -> None:
+    from hgcrn_jax.viz import plot_scenario
+
+    scen = case.scenario
+    scen = replace(scen, focal_index=scen.track_ids.index(case.subject))  # draw the subject
+    title = {o.check: o.measured for o in outcomes}
+    name = "".join(c if c.isalnum() or c in "-_." else "_" for c in label)
+    plot_scenario(scen, case.lane_map, traj, prob, plot_dir / f"{case.name}-{name}.png", title)
+
+
+def main(argv: list[str] | None = None) -> int:
+    quiet_checkpoint_logs()
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument(
+        "--runs",
+        nargs="*",
+        type=Path,
+        default=None,
+        help="runs or model folders (default: the default recipe's seeds that exist)",
+    )
+    ap.add_argument("--no-shipped", action="store_true", help="leave out the shipped model")
+    ap.add_argument("--out", type=Path, default=Path("experiments/results/behaviour"))
+    ap.add_argument("--plot-dir", type=Path, default=None, help="a figure per case and model")
+    ap.add_argument("--scenes", type=Path, default=None, help="write the scenes (AV2 folders)")
+    args = ap.parse_args(argv)
+    runs = [r for r in DEFAULT_RUNS if r.is_dir()] if args.runs is None else args.runs
+    cases = bh.suite()
+    try:
+        if args.scenes is not None:
+            from hgcrn_jax.io import av2
+
+            for c in cases:
+                av2.write_scenario_dir(c.scenario, c.lane_map, args.scenes)
+        models = forecasters(runs, not args.no_shipped)
+        rows = []
+        for label, forecast in models:
+            for case in cases:
+                traj, prob = forecast(case.scenario, case.lane_map)[case.subject]
+                outcomes = bh.evaluate(case, traj, prob)
+                rows += [{"model": label, **asdict(o)} for o in outcomes]
+                if args.plot_dir is not None:
+                    _plot(case, traj, prob, label, outcomes, args.plot_dir)
+    except UserError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    labels = [label for label, _ in models]
+    lines = [
+        "# The behaviour suite: hand-made scenes the history and the map alone decide",
+        "",
+        "`python -m experiments.behaviour"
+        + (" --no-shipped" if args.no_shipped else "")
+        + (" --runs " + " ".join(map(str, runs)) if runs else "")
+        + "` (`make behaviour`). The scenes and checks are `hgcrn_jax.behaviour` "
+        "(its docstring says how each is built): AV2 scenarios at 10 Hz, 50 steps observed "
+        "and 60 forecast, a two-way road of one 3.5 m lane each way, the AV behind the "
+        "focal car, a few static objects on the sidewalk. Every model is asked for every "
+        "track (`Forecaster.forecast_scenario(..., all_agents=True)`); the top mode is the "
+        "most probable after the model's own ranking (`model.top_mode`). The leader's "
+        "forecast is its constant-velocity path from its history. Constant velocity (one "
+        "mode) is the reference: it passes the steady cases and must fail the braking and "
+        "leader ones (its parked car drifts with the tracking noise of the last step).",
+        "",
+        "Models: " + ", ".join(labels[1:]) + ("" if runs else " (no default-recipe run found)"),
+        "",
+        *table(rows, labels),
+    ]
+    text = "\n".join(lines) + "\n"
+    write_bytes_atomic(args.out.with_suffix(".md"), text.encode())
+    clean = [{**r, "measured": None if math.isnan(r["measured"]) else r["measured"]} for r in rows]
+    cases_json = [{"case": c.name, "kind": c.kind, "subject": c.subject, **c.params} for c in cases]
+    write_json_atomic(
+        args.out.with_suffix(".json"), {"models": labels, "cases": cases_json, "rows": clean}
+    )
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
