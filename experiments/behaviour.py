@@ -132,8 +132,9 @@ def main(argv: list[str] | None = None) -> int:
         "track (`Forecaster.forecast_scenario(..., all_agents=True)`); the top mode is the "
         "most probable after the model's own ranking (`model.top_mode`). The leader's "
         "forecast is its constant-velocity path from its history. Constant velocity (one "
-        "mode) is the reference: it passes the steady cases and must fail the braking and "
-        "leader ones (its parked car drifts with the tracking noise of the last step).",
+        "mode, the last observed velocity held) is the reference: it passes the steady cases "
+        "and the parked car and must fail the braking and "
+        "leader ones.",
         "",
         "Models: " + ", ".join(labels[1:]) + ("" if runs else " (no default-recipe run found)"),
         "",

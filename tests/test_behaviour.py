@@ -183,7 +183,7 @@ def test_the_parked_car_stands_at_the_curb_and_the_leader_is_slower_ahead():
         assert gap - (v_f - v_l) * bh.HORIZON_S < bh.LEADER_GAP
 
 
-def test_the_ground_truth_passes_every_check_and_cv_fails_the_braking_and_leader_cases():
+def test_the_ground_truth_passes_every_check_and_cv_fails_only_the_braking_and_leader_cases():
     for case in CASES.values():
         truth = bh.ground_truth(case)
         oracle = np.stack([truth] + [truth + [0.0, 0.2 * k] for k in range(1, 6)])
@@ -191,7 +191,7 @@ def test_the_ground_truth_passes_every_check_and_cv_fails_the_braking_and_leader
     cv = {(o.case, o.check): o.passed for o in bh.run_suite(bh.constant_velocity_forecasts)}
     for (name, check), ok in cv.items():
         kind = CASES[name].kind
-        if kind in ("free_road", "junction"):
+        if kind in ("free_road", "junction", "parked"):
             assert ok, (name, check)
         if kind in ("braking", "leader"):
             assert not ok, (name, check)

@@ -36,8 +36,8 @@ The cases (``suite()``) and their checks, each tolerance a constant below:
 
 ``evaluate`` scores one forecast of a case's subject; ``run_suite`` every case through a
 forecast function such as ``api.Forecaster.forecast_scenario`` or
-``constant_velocity_forecasts`` (the reference: it passes the steady cases and fails the
-braking and leader cases, which shows the checks can tell them apart).
+``constant_velocity_forecasts`` (the reference: it passes the steady and parked cases and
+fails the braking and leader cases, which shows the checks can tell them apart).
 """
 
 from __future__ import annotations
@@ -698,13 +698,13 @@ def run_suite(
 
 
 def constant_velocity_forecasts(scen: Scenario, lmap: LaneMap | None = None) -> Forecasts:
-    """One mode per track: its last observed velocity (from the last two positions) held
-    for the 6 s. The reference the table shows beside the models."""
+    """One mode per track: its last observed velocity held for the 6 s, as the metrics'
+    constant-velocity baseline (``evaluation.constant_velocity``). The reference the table
+    shows beside the models."""
     obs, fut = scen.num_observed, scen.num_steps - scen.num_observed
-    p = scen.positions[:, :obs]
-    vel = (p[:, -1] - p[:, -2]) / STEP_S
     t = np.arange(1, fut + 1) * STEP_S
-    traj = p[:, -1, None] + vel[:, None] * t[None, :, None]
+    vel = scen.velocities[:, obs - 1]
+    traj = scen.positions[:, obs - 1, None] + vel[:, None] * t[None, :, None]
     return {tid: (traj[i][None], np.ones(1)) for i, tid in enumerate(scen.track_ids)}
 
 
