@@ -17,7 +17,7 @@ export PYTHONUNBUFFERED := 1
 export GLIBC_TUNABLES ?= glibc.malloc.hugetlb=1
 
 .PHONY: install data data-check preprocess train eval test lint bench bench-preprocess clean \
-	standard quality realism sweep behaviour
+	standard quality realism sweep behaviour diagnosis
 
 install: $(STAMP)
 
@@ -79,6 +79,14 @@ realism: $(DATA)/test/manifest.json | $(STAMP)
 # model and the default recipe's seeds in runs/quality that exist; BEHAVIOUR_ARGS="--runs DIR..."
 behaviour: | $(STAMP)
 	$(BIN)/python -m experiments.behaviour $(BEHAVIOUR_ARGS)
+
+# Where the top mode's braking prior comes from (experiments/results/diagnosis.*): the focal
+# agents of val, test (and the real sample, where ../shared has it) classified by what they
+# did, the shipped model's stopping mass against how often they stop; train's mix beside them
+DIAGNOSIS_REAL := $(wildcard ../shared/data/av2)
+diagnosis: $(DATA)/test/manifest.json | $(STAMP)
+	$(BIN)/python -m experiments.diagnosis --data $(DATA) --mix train \
+		$(if $(DIAGNOSIS_REAL),--real $(DIAGNOSIS_REAL)) $(DIAGNOSIS_ARGS)
 
 # The paper's ablations and the self-ensemble: make sweep SWEEP=modeling|components|ensemble
 SWEEP ?= modeling

@@ -419,3 +419,79 @@ def test_the_behaviour_table_has_a_row_per_case_check_and_model(tmp_path, capsys
     assert behaviour_main(["--no-shipped", "--runs", str(missing), "--out", str(out)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("error: ") and str(missing) in err[0]
+
+
+def test_the_diagnosis_classes_and_junctions_follow_their_definitions():
+    from experiments.diagnosis import (
+        JUNCTION_M,
+        classify,
+        final_speed,
+        near_junction,
+        summarise,
+        tables,
+    )
+
+    t_hist, t_fut = np.arange(-49, 1) * 0.1, np.arange(1, 61) * 0.1
+
+    def straight(v0, a, t):  # from speed v0 at t = 0 with acceleration a, never reversing
+        v = np.maximum(v0 + a * t, 0.0)
+        s = np.concatenate([[0.0], np.cumsum((v[1:] + v[:-1]) / 2 * 0.1)])
+        return np.stack([s - s[np.argmin(np.abs(t))], np.zeros_like(s)], -1)
+
+    hist = lambda v: straight(v, 0.0, t_hist)  # noqa: E731
+    turn = np.stack([10 * np.sin(t_fut / 3), 10 * (1 - np.cos(t_fut / 3))], -1) * 3
+    futures = {
+        "cruise": straight(10.0, 0.2, t_fut),  # + 1.2 m/s: still cruising
+        "stop": straight(10.0, -2.5, t_fut),
+        "accelerate": straight(10.0, 0.5, t_fut),
+        "slow": straight(10.0, -1.0, t_fut),
+        "turn": turn,
+    }
+    h = np.stack([hist(10.0)] * len(futures) + [hist(0.0)])
+    f = np.stack([*futures.values(), np.zeros((60, 2))])
+    cls, v0, v1 = classify(h, f)
+    assert list(cls) == [*futures, "stand"]
+    assert np.allclose(v0[:-1], 10.0) and v0[-1] == 0.0
+    assert v1[1] < 1.0 and np.allclose(final_speed(f), v1)
+    # junctions: an intersection lane piece within 30 m, not behind
+    lane_feat = np.zeros((3, 4, 8), np.float32)
+    lane_coord = np.zeros((3, 4, 2), np.float32)
+    lane_mask = np.zeros((3, 4), bool)
+    lane_mask[:, 0] = True
+    lane_feat[:, 0, 4] = 1.0
+    lane_coord[0, 0] = [JUNCTION_M - 1, 0.0]  # ahead: near
+    lane_coord[1, 0] = [JUNCTION_M + 1, 0.0]  # too far
+    lane_coord[2, 0] = [-10.0, 0.0]  # behind
+    data = {"lane_feat": lane_feat, "lane_coord": lane_coord, "lane_mask": lane_mask}
+    assert near_junction(data).tolist() == [True, False, False]
+    # a summary and its tables from hand-made rows: the stopping mass per cell
+    n = len(cls)
+    rows = {"ok": np.ones(n, bool), "class": cls, "v0": v0, "v1": v1}
+    rows["junction"] = np.array([True, True, False, False, True, True])
+    stop_mass = np.array([0.5, 0.9, 0.0, 0.1, 0.2, 1.0])
+    zeros = np.zeros(n)
+    rows.update(
+        stop_mass=stop_mass,
+        brake_mass=stop_mass,
+        top_stops=stop_mass > 0.4,
+        top_brakes=stop_mass > 0.4,
+        most_probable_stops=stop_mass > 0.4,
+        best_stops=v1 < 1.0,
+        fde1=np.ones(n),
+        fde1_most_probable=np.ones(n),
+        short_by=zeros,
+        min_fde6=zeros,
+        cv_fde=np.full(n, 2.0),
+    )
+    s = summarise(rows, True)
+    assert s["count"] == n and s["mix"]["stop"] == pytest.approx(1 / 6)
+    assert s["really_stop"] == pytest.approx(2 / 6) and s["near_junction"] == pytest.approx(4 / 6)
+    cell = [c for c in s["reliability"] if c["junction"] and c["speed"] == "10-15"][0]
+    assert cell["count"] == 3 and cell["really_stop"] == pytest.approx(1 / 3)
+    assert cell["stop_mass"] == pytest.approx((0.5 + 0.9 + 0.2) / 3)
+    cruise = [c for c in s["cruising_5_plus"] if c["junction"]][0]
+    assert cruise["count"] == 1 and cruise["top_stops"] == 1.0
+    text = "\n".join(tables({"splits": {"val": s, "train": summarise(rows, False)}}))
+    assert "| val | near | 10-15 | 3 | 33% | 53% |" in text and "| 33% | 53% | 67% |" in text
+    assert "| train | 6 |" in text
+    assert "| near | 10-15 | 3 | 33% | 33% | 3 | 33% | 33% |" in text  # both splits' rates
