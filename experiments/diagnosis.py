@@ -266,7 +266,7 @@ def tables(res: dict) -> list[str]:
     lines = ["## Behaviour mix of the focal agents", ""]
     lines += [
         "| split | n | " + " | ".join(CLASSES) + " | near a junction | really stop |",
-        "|---" * (len(CLASSES) + 5) + "|",
+        "|---" * (len(CLASSES) + 4) + "|",
     ]
     for name, s in res["splits"].items():
         mix = " | ".join(f"{s['mix'][c]:.0%}" for c in CLASSES)

@@ -494,4 +494,8 @@ def test_the_diagnosis_classes_and_junctions_follow_their_definitions():
     text = "\n".join(tables({"splits": {"val": s, "train": summarise(rows, False)}}))
     assert "| val | near | 10-15 | 3 | 33% | 53% |" in text and "| 33% | 53% | 67% |" in text
     assert "| train | 6 |" in text
+    for block in text.split("\n\n"):  # every table's delimiter row as wide as its header
+        rows = [r for r in block.splitlines() if r.startswith("|")]
+        if rows:
+            assert rows[1].count("|") == rows[0].count("|"), rows[0]
     assert "| near | 10-15 | 3 | 33% | 33% | 3 | 33% | 33% |" in text  # both splits' rates
