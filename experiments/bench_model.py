@@ -38,9 +38,10 @@ from hgcrn_jax.pipeline import fit_edge_budgets, full_budgets, pack, take
 from hgcrn_jax.training import Trainer
 
 
-def matmul_rate(n: int = 2048, reps: int = 10) -> float:
-    """Measured float32 matmul FLOP/s of this machine (XLA on the CPU)."""
-    a = jnp.ones((n, n), jnp.float32)
+def matmul_rate(n: int = 2048, reps: int = 10, dtype: str = "float32") -> float:
+    """Measured matmul FLOP/s of this machine's default JAX device (XLA on the CPU) in
+    ``dtype``, on random data (an accelerator runs a product of constants faster)."""
+    a = jax.random.normal(jax.random.key(0), (n, n), jnp.dtype(dtype))
     f = jax.jit(lambda x: x @ x)
     f(a).block_until_ready()
     best = 0.0
@@ -101,13 +102,18 @@ def scenes(name: str, n: int, data_root: Path) -> dict[str, np.ndarray]:
     return schema.stack(rows, cfg)
 
 
-def timed(f, *args, reps: int) -> float:
+def samples(f, *args, reps: int) -> list[float]:
+    """Seconds of each of ``reps`` calls of ``f(*args)``, waited for."""
     times = []
     for _ in range(reps):
         t = time.perf_counter()
         jax.block_until_ready(f(*args))
         times.append(time.perf_counter() - t)
-    return float(np.median(times))
+    return times
+
+
+def timed(f, *args, reps: int) -> float:
+    return float(np.median(samples(f, *args, reps=reps)))
 
 
 def bench(name: str, data: dict[str, np.ndarray], batch: int, steps: int) -> dict:

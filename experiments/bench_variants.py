@@ -51,7 +51,16 @@ def time_alternately(
         state, parts = trainer.train_step(state, batches[0])  # compile
         jax.block_until_ready((parts, trainer.predict(state["params"], single)))
         setups[name] = [trainer, state]
-    names = list(configs)
+    return alternate(setups, batches, single, rounds)
+
+
+def alternate(
+    setups: dict[str, list], batches: list[dict], single: dict | None, rounds: int
+) -> tuple[dict[str, list[float]], dict[str, list[float]]]:
+    """The timing loop of ``time_alternately`` over compiled ``[trainer, state]`` pairs
+    (each state updated in place): a round passes over ``batches`` once with each setup,
+    then (unless ``single`` is None) takes 10 batch-1 forecasts."""
+    names = list(setups)
     step: dict[str, list[float]] = {n: [] for n in names}
     infer: dict[str, list[float]] = {n: [] for n in names}
     for r in range(rounds):
@@ -63,6 +72,8 @@ def time_alternately(
             jax.block_until_ready(parts)
             step[name].append((time.perf_counter() - t) / len(batches))
             setups[name][1] = state
+            if single is None:
+                continue
             t = time.perf_counter()
             for _ in range(10):
                 out = trainer.predict(state["params"], single)
