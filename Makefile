@@ -17,7 +17,7 @@ export PYTHONUNBUFFERED := 1
 export GLIBC_TUNABLES ?= glibc.malloc.hugetlb=1
 
 .PHONY: install data data-check preprocess train eval test lint bench bench-preprocess clean \
-	standard quality realism sweep
+	standard quality realism sweep device-check
 
 install: $(STAMP)
 
@@ -107,6 +107,14 @@ bench: bench-preprocess $(PROC)/tiny/test/manifest.json
 	$(BIN)/python -m experiments.bench_av1_map
 	$(BIN)/python -m experiments.bench_malloc --data $(DATA)/val
 	$(BIN)/python -m experiments.bench_xla_flags --data $(DATA)/val --presets standard
+
+# The accelerator check (experiments/device_check.py): the av2 preset's train step, batch-1
+# latency, segment reductions and the AV2 training time on one device, about 8 minutes on
+# an H100 with DEVICE_ARGS="--device gpu" (after pip install -e '.[cuda]'); by default its
+# quick mode on the CPU, which proves the script end to end.
+DEVICE_ARGS ?= --quick --device cpu
+device-check: | $(STAMP)
+	$(BIN)/python -m experiments.device_check $(DEVICE_ARGS)
 
 clean:
 	rm -rf $(PROC) runs bench_results
