@@ -112,3 +112,22 @@ def test_generated_scenes_are_at_the_density_they_are_calibrated_to():
     sample = dense_scenes.PROFILES["sample"]
     assert got["lanes"][0] > sample["lanes"][0] and got["e1"][0] > sample["e1"][0]
     np.testing.assert_array_equal(data["agent_category"][:, 0], 3)  # the focal agent first
+
+
+def test_results_are_named_after_the_device_and_matched_to_its_datasheet():
+    from types import SimpleNamespace
+
+    from experiments.device_check import datasheet, device_name
+
+    def dev(kind, platform="gpu"):
+        return SimpleNamespace(platform=platform, device_kind=kind)
+
+    assert device_name(dev("cpu", "cpu")) == "cpu" and datasheet(dev("cpu", "cpu")) is None
+    assert device_name(dev("NVIDIA H100 80GB HBM3")) == "h100"
+    assert device_name(dev("NVIDIA H200")) == "h200"
+    assert device_name(dev("NVIDIA A100-SXM4-40GB")) == "a100"
+    assert device_name(dev("NVIDIA GeForce RTX 2080")) == "nvidia_geforce_rtx_2080"
+    assert datasheet(dev("NVIDIA H100 80GB HBM3"))["bf16"] == 989.4  # SXM
+    assert datasheet(dev("NVIDIA H100 PCIe"))["bf16"] == 756.0
+    assert datasheet(dev("NVIDIA H200"))["tf32"] == 494.7
+    assert datasheet(dev("NVIDIA GeForce RTX 2080")) is None
