@@ -95,15 +95,16 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def test_two_processes_train_like_one_device_and_resume(tiny_processed, tmp_path):
+def _two_processes(script: str, args, timeout: float) -> tuple[list, list[tuple[str, str]]]:
+    """Run ``script`` as processes 0 and 1 of a two-process job on a free port (argv:
+    port, process id, then ``args(i)``), one CPU device each and no JAX_* variables of
+    ours; return the processes and their (stdout, stderr)."""
     env = {k: v for k, v in os.environ.items() if not k.startswith("JAX_")}
     env = {**env, "XLA_FLAGS": "--xla_force_host_platform_device_count=1"}
     port = str(_free_port())
-    cmd = [sys.executable, "-c", WORKER, port]
-    args = [str(tiny_processed), str(tmp_path)]
     procs = [
         subprocess.Popen(
-            [*cmd, str(i), *args],
+            [sys.executable, "-c", script, port, str(i), *args(i)],
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,
             text=True,
@@ -112,10 +113,16 @@ def test_two_processes_train_like_one_device_and_resume(tiny_processed, tmp_path
         for i in (0, 1)
     ]
     try:
-        outs = [p.communicate(timeout=600) for p in procs]
+        outs = [p.communicate(timeout=timeout) for p in procs]
     finally:
         for p in procs:
             p.kill()
+    return procs, outs
+
+
+def test_two_processes_train_like_one_device_and_resume(tiny_processed, tmp_path):
+    args = [str(tiny_processed), str(tmp_path)]
+    procs, outs = _two_processes(WORKER, lambda i: args, timeout=600)
     for p, (_, err) in zip(procs, outs):
         assert p.returncode == 0, err[-3000:]
     res = json.loads(next(x for x in outs[0][0].splitlines() if x.startswith('{"losses"')))
@@ -300,24 +307,8 @@ def test_a_lost_process_ends_the_others_with_one_line(tmp_path, gone):
     """A process of a two-process job is killed between collectives (process 0: the
     coordinator itself): the other says so in one line naming itself and exits 2 at once,
     not with JAX's raw error and its shutdown's fatal abort minutes later."""
-    env = {k: v for k, v in os.environ.items() if not k.startswith("JAX_")}
-    env = {**env, "XLA_FLAGS": "--xla_force_host_platform_device_count=1"}
-    port, other = str(_free_port()), 1 - gone
-    procs = [
-        subprocess.Popen(
-            [sys.executable, "-c", LOSER, port, str(i), str(gone), str(tmp_path)],
-            stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE,
-            text=True,
-            env=env,
-        )
-        for i in (0, 1)
-    ]
-    try:
-        outs = [p.communicate(timeout=90) for p in procs]
-    finally:
-        for p in procs:
-            p.kill()
+    other = 1 - gone
+    procs, outs = _two_processes(LOSER, lambda i: [str(gone), str(tmp_path)], timeout=90)
     assert procs[gone].returncode == 0
     err = outs[other][1]
     assert procs[other].returncode == 2, err[-3000:]
