@@ -27,6 +27,20 @@ Four are registered (``model.parts``) under the names ``model.decoder`` takes:
   distance from the constant-velocity endpoint (a learnt width per mode), so an
   untrained pointer sits near that endpoint, pulled towards the lane nodes around it; a
   pair MLP of the agent's embedding, the lane node's and their offset learns the rest.
+- ``kinematic``: ``lanes`` that also reads the agent's acceleration. Its longitudinal
+  acceleration over the last second (the mean velocity of the last snapshot's steps
+  against the one before, from the observed displacements) is a feature of every
+  branch; the constant-acceleration extrapolation (held at rest once a braking agent
+  stops, ``kinematic_path``) is one more goal candidate beside the constant-velocity
+  endpoint, and the prior path the residuals start from. A decoder that sees only the
+  current velocity extrapolates a braking car past its stop point and must learn a
+  cruising car's steadiness back from the encoder's features; with the acceleration
+  beside the velocity the history's own kinematics can decide both.
+- ``worlds``: ``lanes`` for the multi-agent track (train it with ``train.wta=scene``):
+  world k of a scene is mode k of every agent in it, and one score per world comes from
+  a scene-level head over the agents' mode-k embeddings (``AnchoredDecoder.world_head``),
+  so all the agents of a scene share its K probabilities. Per-agent scores joined by
+  index rate a world by the mean of marginals that were never trained to agree.
 - ``smooth``: ``anchored`` with the path residual in a Bernstein basis of degree
   ``PATH_DEGREE`` that vanishes at both ends, instead of a free offset per step. A mode
   that winner-takes-all rarely trains then still draws a smooth path (free per-step
@@ -48,6 +62,7 @@ from hgcrn_jax.model.ops import gather
 from hgcrn_jax.scenario import STEP_S
 
 PATH_DEGREE = 8
+ACCEL_RANGE = (-8.0, 4.0)  # m/s^2: a car's hardest braking and strongest acceleration
 
 
 def bernstein_interior(num_future: int, degree: int) -> jnp.ndarray:
@@ -69,6 +84,35 @@ def current_state(agent_state: jax.Array) -> tuple[jax.Array, jax.Array, jax.Arr
     norm = jnp.linalg.norm(head, axis=-1, keepdims=True)
     head = jnp.where(norm > 1e-6, head / jnp.maximum(norm, 1e-6), jnp.array([1.0, 0.0]))
     return pos, head, agent_state[:, 2:4]
+
+
+def longitudinal_accel(disp: jax.Array, head: jax.Array) -> jax.Array:
+    """(N,) m/s^2 along each agent's current heading (N, 2): the mean velocity over the
+    last snapshot's steps against the snapshot's before, from ``disp`` (P, N, TAU * 3),
+    each step's displacement in metres and its validity (``graph_batch``). 0 where a
+    step of the two is unobserved, clipped to ``ACCEL_RANGE``."""
+    P, N = disp.shape[:2]
+    d = disp.reshape(P, N, -1, 3)[-2:]  # (2, N, TAU, 3)
+    tau = d.shape[2]
+    if P < 2:
+        return jnp.zeros((N,), disp.dtype)
+    vel = jnp.sum(d[..., :2], axis=2) / (tau * STEP_S)  # (2, N, 2) m/s
+    ok = jnp.all(d[..., 2] > 0, axis=(0, 2))  # (N,)
+    acc = jnp.sum((vel[1] - vel[0]) * head, -1) / (tau * STEP_S)
+    return jnp.where(ok, jnp.clip(acc, *ACCEL_RANGE), 0.0)
+
+
+def kinematic_path(v_loc: jax.Array, accel: jax.Array, t: jax.Array) -> jax.Array:
+    """(N, F, 2) metres in each agent's frame: the longitudinal speed v_loc[:, 0] changed at
+    ``accel`` (N,) m/s^2 and held at rest once it reaches 0 (a braking car stops, it does
+    not reverse), the lateral speed held; at ``t`` (F,) seconds. An agent moving backwards
+    keeps its velocity."""
+    v = v_loc[:, :1]  # (N, 1)
+    a = jnp.where(v > 0, accel[:, None], 0.0)
+    t_stop = jnp.where(a < 0, v / jnp.maximum(-a, 1e-6), jnp.inf)
+    tt = jnp.minimum(t[None, :], t_stop)  # (N, F)
+    s = v * tt + 0.5 * a * tt**2
+    return jnp.stack([s, v_loc[:, 1:] * t[None, :]], -1)
 
 
 def _to_local(v: jax.Array, head: jax.Array) -> jax.Array:
@@ -139,9 +183,11 @@ class LaneAnchor(nn.Module):
     num_modes: int
 
     @nn.compact
-    def __call__(self, x, pos, head, cv_end, lanes: Lanes) -> jax.Array:
+    def __call__(self, x, pos, head, cv_end, lanes: Lanes, extra=None) -> jax.Array:
         """x (N, w) agent features, pos (N, 2) metres and head (N, 2) scenario frame,
-        cv_end (N, 2) local in 10 m units -> anchors (N, K, 2) local, 10 m units."""
+        cv_end (N, 2) local in 10 m units (and ``extra`` (N, E, 2), more candidates the
+        same way, each with a logit learnt from the agent alone) -> anchors (N, K, 2)
+        local, 10 m units."""
         d, K = self.hidden, self.num_modes
         B, L = lanes.rows.shape
         N, Nl = x.shape[0], lanes.h.shape[0]
@@ -173,9 +219,14 @@ class LaneAnchor(nn.Module):
         log_w = self.param("log_width", nn.initializers.zeros, (K,))  # width 10 m at start
         prior = -jnp.sum(to_cv**2, -1, keepdims=True) / (2 * jnp.exp(2 * log_w))  # (N, C, K)
         logits = jnp.where(keep[..., None], learnt + prior, -1e9)
-        logits = jnp.concatenate([logits, cv_logit[:, None]], 1)  # (N, C + 1, K)
+        own, cand_own = [cv_logit[:, None]], [cv_end[:, None]]
+        if extra is not None:
+            E = extra.shape[1]
+            own.append(nn.Dense(E * K, kernel_init=zero, name="extra_logit")(x).reshape(N, E, K))
+            cand_own.append(extra)
+        logits = jnp.concatenate([logits, *own], 1)  # (N, C + 1 [+ E], K)
         w = jax.nn.softmax(logits, axis=1)
-        cand = jnp.concatenate([rel, cv_end[:, None]], 1)  # (N, C + 1, 2)
+        cand = jnp.concatenate([rel, *cand_own], 1)  # (N, C + 1 [+ E], 2)
         return jnp.einsum("nlk,nlc->nkc", w, cand)
 
 
@@ -185,37 +236,57 @@ class AnchoredDecoder(nn.Module):
     num_future: int
     path_degree: int = 0  # 0: a free residual per step; n: a Bernstein basis of degree n
     lane_goals: bool = False  # anchor each mode's goal on the lane graph (``LaneAnchor``)
+    kinematic: bool = False  # read the acceleration too (``longitudinal_accel``)
+    world_scores: bool = False  # one score per world of each scene (``world_head``)
 
     @property
     def reads_lanes(self) -> bool:
         """Whether the model must pass the lane nodes (``lanes``) to this decoder."""
         return self.lane_goals
 
+    @property
+    def reads_motion(self) -> bool:
+        """Whether the model must pass the snapshots' displacements (``disp``)."""
+        return self.kinematic
+
     @nn.compact
     def __call__(
-        self, h: jax.Array, agent_state: jax.Array, lanes: Lanes | None = None
+        self,
+        h: jax.Array,
+        agent_state: jax.Array,
+        lanes: Lanes | None = None,
+        disp: jax.Array | None = None,
     ) -> tuple[jax.Array, jax.Array]:
         """h (N, d), agent_state (N, 6) of the last snapshot (and with ``lane_goals`` the
-        lane nodes; N = B * A, or any agent rows with ``lanes.scene``) -> trajectories
+        lane nodes; N = B * A, or any agent rows with ``lanes.scene``; with ``kinematic``
+        every snapshot's displacements ``disp`` (P, N, TAU * 3)) -> trajectories
         (N, K, F, 2) in metres in the scenario frame, scores (N, K)."""
         d, K, F = self.hidden, self.num_modes, self.num_future
         pos, head, vel = current_state(agent_state)
         v_loc = _to_local(vel, head)  # (N, 2) m/s: forward and lateral speed
         t = STEP_S * jnp.arange(1, F + 1, dtype=h.dtype)  # (F,)
         cv = v_loc[:, None, :] * t[None, :, None] * COORD_SCALE  # (N, F, 2) in 10 m units
-        kin = jnp.concatenate([v_loc * COORD_SCALE, head], -1)  # what a local decoder needs
-        x = jnp.concatenate([h, kin], -1)
+        kin = [v_loc * COORD_SCALE, head]  # what a local decoder needs
+        base = cv  # the path the goal offsets and the residuals start from
+        if self.kinematic:
+            if disp is None:
+                raise ValueError("a kinematic decoder needs the displacements (disp=)")
+            accel = longitudinal_accel(disp, head)  # (N,)
+            base = kinematic_path(v_loc, accel, t) * COORD_SCALE  # (N, F, 2) 10 m units
+            kin += [accel[:, None] * COORD_SCALE, base[:, -1]]
+        x = jnp.concatenate([h, *kin], -1)
         xk = jnp.broadcast_to(x[:, None], (x.shape[0], K, x.shape[-1]))
         if self.lane_goals:
             if lanes is None:
                 raise ValueError("a decoder with lane_goals needs the lane nodes (lanes=)")
-            anchor = LaneAnchor(d, K, name="lane_anchor")(x, pos, head, cv[:, -1], lanes)
+            extra = base[:, None, -1] if self.kinematic else None
+            anchor = LaneAnchor(d, K, name="lane_anchor")(x, pos, head, cv[:, -1], lanes, extra)
             mode = jnp.broadcast_to(jnp.eye(K, dtype=x.dtype), (x.shape[0], K, K))
             # offsets start within a metre or so: the pointer places the untrained goals
             off = MLP((d, d, 2), last_scale=1e-2, name="goal_head")(xk, mode, anchor)
             goals = anchor + off
         else:
-            goals = cv[:, None, -1] + MLP((d, d, K * 2), name="goal_head")(x).reshape(-1, K, 2)
+            goals = base[:, None, -1] + MLP((d, d, K * 2), name="goal_head")(x).reshape(-1, K, 2)
         goal_emb = MLP((d,), final_act=True, name="goal_embed")(goals)
         z = jnp.concatenate([xk, goal_emb], -1)
         if self.path_degree:
@@ -225,11 +296,31 @@ class AnchoredDecoder(nn.Module):
             body = jnp.einsum("fn,aknc->akfc", basis, coef)
         else:
             body = MLP((d, d, (F - 1) * 2), name="reg_head")(z).reshape(-1, K, F - 1, 2)
-        # prior path: the constant-velocity path bent linearly in time to end at the goal
+        # prior path: the constant-velocity (kinematic: constant-acceleration) path bent
+        # linearly in time to end at the goal
         ramp = (t[:-1] / t[-1])[None, None, :, None]
-        prior = cv[:, None, :-1] + ramp * (goals - cv[:, None, -1])[:, :, None]
+        prior = base[:, None, :-1] + ramp * (goals - base[:, None, -1])[:, :, None]
         traj = jnp.concatenate([prior + body, goals[:, :, None]], axis=2)  # (N, K, F, 2)
         traj_emb = MLP((d,), final_act=True, name="traj_embed")(traj.reshape(-1, K, F * 2))
-        scores = MLP((d, d, 1), name="score_head")(jnp.concatenate([z, traj_emb], -1))[..., 0]
+        zt = jnp.concatenate([z, traj_emb], -1)
+        if self.world_scores:
+            scores = self.world_head(zt, lanes)
+        else:
+            scores = MLP((d, d, 1), name="score_head")(zt)[..., 0]
         scene = _to_scene(traj / COORD_SCALE, head)  # (N, K, F, 2) metres
         return scene + pos[:, None, None], scores
+
+    def world_head(self, zt: jax.Array, lanes: Lanes) -> jax.Array:
+        """The scores of the multi-agent track's worlds: world k of a scene is mode k of
+        each of its agents, and its score comes from the max over those agents of an
+        embedding of their mode k (zt (N, K, w): agent, goal and path), so every agent of a
+        scene gets the same K scores (N, K)."""
+        d = self.hidden
+        B = lanes.rows.shape[0]
+        N = zt.shape[0]
+        scene = jnp.arange(N) // (N // B) if lanes.scene is None else lanes.scene  # (N,)
+        e = MLP((d, d), final_act=True, name="world_embed")(zt)  # (N, K, d), >= 0
+        pooled = jax.ops.segment_max(e, scene, num_segments=B + 1)  # (B + 1, K, d)
+        pooled = jnp.where(jnp.isfinite(pooled), pooled, 0.0)  # a scene without agents
+        world = MLP((d, 1), name="world_head")(pooled)[..., 0]  # (B + 1, K)
+        return jnp.take(world, scene, axis=0)

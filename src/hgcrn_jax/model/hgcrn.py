@@ -153,14 +153,15 @@ class HGCRN(nn.Module):
 
         decoder = self.part("decoder")(d, cfg.num_modes, self.graph.num_future, name="decoder")
         h_a = h_a.astype(jnp.promote_types(h_a.dtype, jnp.float32))
+        extra = {}
         if getattr(decoder, "reads_lanes", False):  # a decoder that reads the lane nodes
             scene = g.agent_slots // A  # (N_a,); B where no agent
-            lanes = Lanes(
+            extra["lanes"] = Lanes(
                 h_l, g32.lane_coord, g32.lane_mask, batch["lane_rows"], cfg.lane_candidates, scene
             )
-            traj, scores = decoder(h_a, g32.agent_state[-1], lanes)
-        else:
-            traj, scores = decoder(h_a, g32.agent_state[-1])  # (N_a, K, F, 2) m, scene frame
+        if getattr(decoder, "reads_motion", False):  # and the observed displacements
+            extra["disp"] = g32.agent_disp
+        traj, scores = decoder(h_a, g32.agent_state[-1], **extra)  # (N_a, K, F, 2) m, scene
         # back from the packed agent rows to the B*A agent slots (zeros where no agent)
         traj, scores = g32.unpack(traj), g32.unpack(scores)
         K, F = cfg.num_modes, self.graph.num_future

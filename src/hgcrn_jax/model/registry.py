@@ -32,7 +32,8 @@ Parts and the interface each must have:
   row by row over the batch's packed agent rows (N, not B x A: ``graph_batch``);
   one whose instance has ``reads_lanes`` True is called with the lane nodes as well,
   ``(h, agent_state, lanes)`` (``decoder.Lanes``: the lane nodes, each row's scene,
-  and how many of them each agent may weigh, ``model.lane_candidates``);
+  and how many of them each agent may weigh, ``model.lane_candidates``); one with
+  ``reads_motion`` True gets every snapshot's displacements too, ``disp=`` (P, N, TAU * 3);
 - ``loss``: ``loss(traj, scores, batch, train_cfg, lane_radius) -> (total, parts)``.
 """
 
