@@ -632,6 +632,8 @@ def test_non_finite_loss_stops_with_the_step_and_no_checkpoint(tiny_processed, t
         "model.decoder=paper",
         "model.decoder=lanes",
         "model.decoder=lanes model.lane_candidates=16",
+        "model.decoder=kinematic",
+        "model.decoder=worlds train.wta=scene",
         "model.local_motion=false",
     ],
 )
@@ -657,6 +659,15 @@ def test_ablation_variants_run(trainer_and_data, switch):
         assert "encoder" not in p and "static" not in p
     if switch.startswith("model.decoder=lanes"):
         assert "lane_anchor" in p["decoder"]
+    if switch == "model.decoder=kinematic":
+        assert "extra_logit" in p["decoder"]["lane_anchor"]
+    if switch.startswith("model.decoder=worlds"):  # one set of K scores per scene
+        assert "world_head" in p["decoder"] and "score_head" not in p["decoder"]
+        agents = np.asarray(batch["agent_mask"])
+        s = np.asarray(scores)
+        for b in range(s.shape[0]):
+            mine = s[b][agents[b]]
+            assert len(mine) > 1 and np.allclose(mine, mine[0])
 
 
 def _count(tree) -> int:
@@ -1113,6 +1124,128 @@ def test_the_road_term_judges_only_untrained_modes_within_the_lane_crop():
     assert everywhere == pytest.approx(((10.0 - ROAD_MARGIN) + (70.0 - ROAD_MARGIN)) / 2)
     parked = {**batch, "agent_state": jnp.zeros((1, P, 1, 6))}
     assert float(road_loss(traj, parked, w, k_star, lane_radius=60.0)) == 0.0
+
+
+def _braking_history(speed_now, accel, ang, P=10, tau=5):
+    """Displacements (P, N, TAU * 3) of agents that brake steadily at ``accel`` to reach
+    ``speed_now`` at the last step, heading ``ang`` (N,)."""
+    from hgcrn_jax.scenario import STEP_S
+
+    n = len(speed_now)
+    steps = np.arange(P * tau) - (P * tau - 1)  # ..., -1, 0: step times in steps
+    v = speed_now[:, None] + accel[:, None] * steps[None] * STEP_S  # (N, H) m/s
+    d = v * STEP_S  # (N, H) metres per step along the heading
+    xy = d[..., None] * np.stack([np.cos(ang), np.sin(ang)], -1)[:, None]  # (N, H, 2)
+    disp = np.concatenate([xy, np.ones_like(xy[..., :1])], -1)  # with validity
+    return disp.reshape(n, P, tau * 3).transpose(1, 0, 2).astype(np.float32)
+
+
+def test_the_acceleration_is_read_from_the_history_along_the_heading():
+    """``longitudinal_accel`` gives back a steady braking or accelerating history's rate at
+    any heading, 0 where a step of the last two snapshots is unobserved, and clips rates
+    no car reaches; ``kinematic_path`` stops a braking car at v^2 / 2a and holds it
+    there, accelerates the other and leaves an agent moving backwards on its velocity."""
+    from hgcrn_jax.model.decoder import ACCEL_RANGE, kinematic_path, longitudinal_accel
+
+    ang = np.array([0.0, 2.5, -1.0, 0.7])
+    accel = np.array([-2.0, -3.0, 1.5, -30.0])
+    disp = _braking_history(np.array([8.0, 14.0, 5.0, 20.0]), accel, ang)
+    head = jnp.asarray(np.stack([np.cos(ang), np.sin(ang)], -1), jnp.float32)
+    got = np.asarray(longitudinal_accel(jnp.asarray(disp), head))
+    np.testing.assert_allclose(got[:3], accel[:3], atol=1e-3)
+    assert got[3] == ACCEL_RANGE[0]
+    unseen = disp.copy()
+    unseen[-2, 1, 2] = 0.0  # one step of agent 1's snapshot before the last
+    assert float(longitudinal_accel(jnp.asarray(unseen), head)[1]) == 0.0
+
+    t = jnp.asarray(0.1 * np.arange(1, 61), jnp.float32)
+    v = jnp.asarray([[8.0, 0.5], [10.0, 0.0], [-2.0, 0.0]])
+    path = np.asarray(kinematic_path(v, jnp.asarray([-2.0, 1.0, -2.0]), t))
+    assert abs(path[0, -1, 0] - 8.0**2 / (2 * 2.0)) < 1e-3  # stopped at 16 m
+    assert np.all(np.diff(path[0, :, 0]) >= -1e-6)  # and never reverses
+    np.testing.assert_allclose(path[0, :, 1], 0.5 * np.asarray(t), rtol=1e-6)
+    assert abs(path[1, -1, 0] - (10.0 * 6 + 0.5 * 36)) < 1e-3
+    np.testing.assert_allclose(path[2, :, 0], -2.0 * np.asarray(t), rtol=1e-6)
+
+
+def test_the_kinematic_decoder_starts_on_the_braking_path():
+    """With its goal and residual heads zeroed, the kinematic decoder (without lane goals)
+    puts every mode on the constant-acceleration path, stopping where a steadily braking
+    car stops, where the anchored decoder would drive on at the current speed."""
+    from hgcrn_jax.model.decoder import AnchoredDecoder
+    from hgcrn_jax.model.graph_batch import COORD_SCALE
+
+    d, K, F = 8, 3, 60
+    ang = np.array([0.4, -2.0])
+    speed, accel = np.array([10.0, 6.0]), np.array([-2.5, -2.0])
+    state = np.zeros((2, 6), np.float32)
+    state[:, :2] = np.array([[3.0, 1.0], [-4.0, 2.0]]) * COORD_SCALE
+    state[:, 2:4] = speed[:, None] * np.stack([np.cos(ang), np.sin(ang)], -1)
+    state[:, 4:6] = np.stack([np.cos(ang), np.sin(ang)], -1)
+    disp = jnp.asarray(_braking_history(speed, accel, ang))
+    h = jnp.asarray(np.random.default_rng(1).normal(size=(2, d)), jnp.float32)
+    dec = AnchoredDecoder(d, K, F, kinematic=True)
+    assert dec.reads_motion and not AnchoredDecoder(d, K, F).reads_motion
+    params = dec.init(jax.random.key(0), h, jnp.asarray(state), disp=disp)
+    zero = jax.tree.map(jnp.zeros_like, params)
+    keep = {k: v for k, v in params["params"].items() if k not in ("goal_head", "reg_head")}
+    zero["params"].update(keep)
+    traj, _ = dec.apply(zero, h, jnp.asarray(state), disp=disp)
+    stop = state[:, :2] / COORD_SCALE + (speed**2 / (2 * -accel))[:, None] * state[:, 4:6]
+    for k in range(K):
+        np.testing.assert_allclose(np.asarray(traj[:, k, -1]), stop, atol=2e-3)
+    with pytest.raises(ValueError, match="displacements"):
+        dec.apply(zero, h, jnp.asarray(state))
+
+
+def test_the_worlds_decoder_needs_the_joint_loss():
+    with pytest.raises(ValueError, match="train.wta=scene"):
+        override(SMALL, ["model.decoder=worlds"])
+    with pytest.raises(ValueError, match="train.wta"):
+        override(SMALL, ["train.wta=world"])
+
+
+def test_joint_winner_takes_all_trains_the_world_of_least_mean_error():
+    """Two scored agents whose own best modes differ (0 and 1) and an unscored one: under
+    train.wta=scene both scored agents train on the mode of least mean goal error over
+    them (mode 1 here, though agent 0's own best is 0), the unscored agent keeps its own,
+    and the score term is over the scored agents alone."""
+    from hgcrn_jax.config import TrainConfig
+    from hgcrn_jax.model.losses import joint_best, loss_fn
+
+    K, F = 3, 4
+    ends = np.array(
+        [
+            [[0.0, 0.0], [1.0, 0.0], [9.0, 0.0]],  # agent 0: mode 0 exact, mode 1 off by 1
+            [[8.0, 0.0], [0.0, 0.0], [9.0, 0.0]],  # agent 1: mode 1 exact, mode 0 off by 8
+            [[5.0, 0.0], [5.0, 0.0], [0.0, 0.0]],  # agent 2 (unscored): mode 2 exact
+        ]
+    )
+    traj = np.repeat(ends[:, :, None], F, axis=2)[None].astype(np.float32)  # (1, 3, K, F, 2)
+    batch = {
+        "target": np.zeros((1, 3, F, 2), np.float32),
+        "target_valid": np.ones((1, 3, F), bool),
+        "agent_mask": np.ones((1, 3), bool),
+        "agent_valid": np.ones((1, 2, 3), bool),
+        "agent_type": np.zeros((1, 3), np.int32),
+        "agent_scored": np.array([[True, True, False]]),
+    }
+    batch = {k: jnp.asarray(v) for k, v in batch.items()}
+    from hgcrn_jax.model.losses import smooth_l1
+
+    err = smooth_l1(jnp.asarray(traj)[..., -1, :]).sum(-1)  # (1, 3, K): target at 0
+    own = jnp.argmin(err, -1)
+    assert own.tolist() == [[0, 1, 2]]
+    k, scored = joint_best(err, own, batch, jnp.ones((1, 3)))
+    assert k.tolist() == [[1, 1, 2]] and scored.tolist() == [[1.0, 1.0, 0.0]]
+    scores = jnp.zeros((1, 3, K))
+    _, agent_parts = loss_fn(jnp.asarray(traj), scores, batch, TrainConfig(lambda_road=0))
+    _, joint_parts = loss_fn(
+        jnp.asarray(traj), scores, batch, TrainConfig(lambda_road=0, wta="scene")
+    )
+    assert float(agent_parts["goal"]) == pytest.approx(0.0, abs=1e-6)
+    assert float(joint_parts["goal"]) == pytest.approx(float(smooth_l1(jnp.asarray(1.0))) / 3)
+    assert float(joint_parts["score_count"]) == 2.0
 
 
 def test_the_smooth_decoder_draws_smooth_paths_from_the_same_anchor():

@@ -105,6 +105,7 @@ CHOICES: dict[str, tuple[str, ...]] = {
     "model.dtype": ("float32", "bfloat16"),
     "train.score_loss": ("max_margin", "cross_entropy"),
     "train.loss_agents": ("dynamic", "all"),
+    "train.wta": ("agent", "scene"),
     "train.road_lanes": ("reachable", "all"),
     "train.input": ("memory", "stream"),
 }
@@ -238,9 +239,13 @@ class ModelConfig:
         map_encoder: the lane-graph encoder.
         motion_encoder: gru | none (a linear embedding of the state).
         decoder: lanes (anchored, each mode's goal drawn toward lane nodes by a
-            pointer) | anchored (agent frame, constant-velocity prior) | smooth
-            (anchored, paths in a Bernstein basis) | paper. The default is the one
-            ``experiments/results/quality.md`` measured best.
+            pointer) | kinematic (lanes reading the acceleration too, its
+            constant-acceleration path a candidate and the prior) | worlds (lanes with
+            one score per world, mode k of every agent of a scene, from a scene-level
+            head: the multi-agent track, with train.wta=scene) | anchored (agent frame,
+            constant-velocity prior) | smooth (anchored, paths in a Bernstein basis) |
+            paper. The default is the one ``experiments/results/quality.md`` measured
+            best.
         lane_candidates: decoder=lanes: lane nodes of its scene each agent's goal
             pointer weighs, the nearest its constant-velocity endpoint (0, or at least
             graph.max_lanes: all); it bounds the decoder's memory at the av2 preset
@@ -320,6 +325,10 @@ class TrainConfig:
         score_loss: cross_entropy on the best mode (HiVT/QCNet style) | max_margin
             (the paper's).
         loss_agents: agents in the loss: dynamic (AV2's dynamic types) | all.
+        wta: whose best mode winner-takes-all trains: agent (each agent's own, the
+            paper's) | scene (the multi-agent track's joint loss: the world, the one
+            mode index k of every scored agent of a scene, of least mean goal error;
+            what ``model.decoder=worlds`` trains with).
         seed: parameter initialisation and epoch order.
         checkpoint_every: steps between checkpoints of the latest state.
         max_steps: 0: no limit beyond epochs.
@@ -349,6 +358,7 @@ class TrainConfig:
     loss: str = "hgcrn"
     score_loss: str = "cross_entropy"
     loss_agents: str = "dynamic"
+    wta: str = "agent"
     seed: int = 0
     checkpoint_every: int = 200
     max_steps: int = 0
@@ -390,6 +400,10 @@ class Config:
 
     def __post_init__(self) -> None:
         t = self.train
+        if self.model.decoder == "worlds" and t.wta != "scene":
+            raise ValueError(
+                "model.decoder=worlds scores whole worlds: train it with train.wta=scene"
+            )
         _check_memory(
             f"train.batch_size={t.batch_size}", t.batch_size, self.graph, "use a smaller batch"
         )
@@ -428,7 +442,10 @@ def _coerce(value: str, typ: Any) -> Any:
 
 
 def override(cfg: Config, assignments: list[str]) -> Config:
-    """Apply ``section.field=value`` assignments (sections: graph, model, train)."""
+    """Apply ``section.field=value`` assignments (sections: graph, model, train). The
+    whole configuration is checked once, after all of them: a rule between two fields
+    (``Config.__post_init__``) does not depend on the order they are given in."""
+    sections = {name: getattr(cfg, name) for name in ("graph", "model", "train")}
     for item in assignments:
         if "=" not in item or "." not in item.split("=", 1)[0]:
             raise ValueError(f"override {item!r} is not section.field=value")
@@ -436,7 +453,7 @@ def override(cfg: Config, assignments: list[str]) -> Config:
         section, name = key.split(".", 1)
         if section not in ("graph", "model", "train"):
             raise ValueError(f"unknown section {section!r} in {item!r}")
-        sub = getattr(cfg, section)
+        sub = sections[section]
         types = {f.name: f.type for f in fields(sub)}
         if name not in types:
             raise ValueError(f"unknown field {section}.{name}; fields: {sorted(types)}")
@@ -444,5 +461,5 @@ def override(cfg: Config, assignments: list[str]) -> Config:
             typed = _coerce(value, types[name])
         except ValueError:
             raise ValueError(f"{key}={value!r} is not of type {types[name]}") from None
-        cfg = replace(cfg, **{section: replace(sub, **{name: typed})})
-    return cfg
+        sections[section] = replace(sub, **{name: typed})
+    return replace(cfg, **sections) if assignments else cfg

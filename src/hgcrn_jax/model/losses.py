@@ -6,10 +6,11 @@ dynamic AV2 type: static objects and background cannot move and only dilute the 
 k* is the mode with the smallest smooth-L1 goal error. Goal and regression losses are
 smooth-L1 on k* (regression over steps 1..T-1 that are valid); the score loss is the
 cross-entropy of k* under softmax(q) (the default), or the paper's max-margin loss
-pushing q_{k*} above every other q_k by epsilon. Each term is averaged over participating
-agents of the whole batch. ``train.lambda_road`` (0.5 by default, 0 in the paper) adds
-``road_loss`` for the modes WTA leaves untrained, judged against the lanes
-``train.road_lanes`` names.
+pushing q_{k*} above every other q_k by epsilon. With ``train.wta = "scene"`` (the
+multi-agent track) k* of a scene's scored agents is their joint best, ``joint_best``.
+Each term is averaged over participating agents of the whole batch.
+``train.lambda_road`` (0.5 by default, 0 in the paper) adds ``road_loss`` for the modes
+WTA leaves untrained, judged against the lanes ``train.road_lanes`` names.
 """
 
 from __future__ import annotations
@@ -60,8 +61,11 @@ def loss_fn(
 
     goal_err = smooth_l1(traj[..., -1, :] - target[:, :, None, -1]).sum(-1)  # (B, A, K)
     k_star = jnp.argmin(goal_err, axis=-1)  # (B, A)
+    scored = w  # the agents the score term trains
+    if cfg.wta == "scene":
+        k_star, scored = joint_best(goal_err, k_star, batch, w)
     best = jnp.take_along_axis(traj, k_star[..., None, None, None], axis=2)[:, :, 0]  # (B,A,F,2)
-    l_goal = (jnp.min(goal_err, -1) * w).sum() / n
+    l_goal = (jnp.take_along_axis(goal_err, k_star[..., None], -1)[..., 0] * w).sum() / n
 
     step_err = smooth_l1(best[:, :, :-1] - target[:, :, :-1]).sum(-1)  # (B, A, F-1)
     sv = tvalid[:, :, :-1].astype(traj.dtype)
@@ -76,17 +80,36 @@ def loss_fn(
         margin = jax.nn.relu(scores - q_star + cfg.score_margin)
         others = 1.0 - jax.nn.one_hot(k_star, K, dtype=traj.dtype)
         per = (margin * others).sum(-1) / (K - 1)
-    l_score = (per * w).sum() / n
+    l_score = (per * scored).sum() / jnp.maximum(scored.sum(), 1.0)
 
     total = cfg.lambda_goal * l_goal + cfg.lambda_reg * l_reg + cfg.lambda_score * l_score
     # the count of agents in the loss, unclamped: a device whose scenes have none carries
     # no weight in across_devices (its terms are 0 over the clamped n)
     parts = {"loss": total, "goal": l_goal, "reg": l_reg, "score": l_score, "agents": w.sum()}
+    if cfg.wta == "scene":
+        parts["score_count"] = scored.sum()
     if cfg.lambda_road:
         l_road, judged = road_loss_and_count(traj, batch, w, k_star, lane_radius, cfg.road_lanes)
         total = total + cfg.lambda_road * l_road
         parts = {**parts, "loss": total, "road": l_road, "road_count": judged}
     return total, parts
+
+
+def joint_best(
+    goal_err: jax.Array, k_agent: jax.Array, batch: dict[str, jax.Array], w: jax.Array
+) -> tuple[jax.Array, jax.Array]:
+    """The joint winner-takes-all of the multi-agent track (``train.wta = "scene"``).
+    goal_err (B, A, K), each agent's own best mode k_agent (B, A), the loss agents w
+    (B, A) -> (k* (B, A), the agents the score term trains (B, A)). A scene's world k is
+    mode k of each of its scored agents (focal and scored tracks, as the track scores
+    them); its best world has the least mean goal error over those of them in the loss,
+    and they all train on it. The other agents of the loss keep their own best mode (they
+    are in no world), and only the scored ones train the scores, which rate worlds."""
+    joint = (w > 0) & batch["agent_scored"]  # (B, A)
+    jw = joint.astype(goal_err.dtype)
+    world_err = (goal_err * jw[..., None]).sum(1) / jnp.maximum(jw.sum(1), 1.0)[:, None]
+    k_world = jnp.argmin(world_err, axis=-1)  # (B,)
+    return jnp.where(joint, k_world[:, None], k_agent), jw
 
 
 def across_devices(
@@ -101,10 +124,12 @@ def across_devices(
     def mean(x, w):
         return (x * w).sum() / jnp.maximum(w.sum(), 1.0)
 
-    counts = ("agents", "road_count")
+    counts = ("agents", "road_count", "score_count")
     out = {k: mean(v, n) for k, v in parts.items() if k not in (*counts, "loss")}
     if "road" in parts:
         out["road"] = mean(parts["road"], parts["road_count"])
+    if "score_count" in parts:  # joint WTA: the score term is over the scored agents
+        out["score"] = mean(parts["score"], parts["score_count"])
     if cfg.loss == "hgcrn":
         total = cfg.lambda_goal * out["goal"] + cfg.lambda_reg * out["reg"]
         total = total + cfg.lambda_score * out["score"]
