@@ -123,4 +123,15 @@ def test_the_api_gives_the_worlds_of_a_raw_scene(av2_sample_dir):
     assert set(worlds) == set(marginal)
     for track, (traj, _) in marginal.items():
         np.testing.assert_array_equal(worlds[track], traj)  # world k: every track's mode k
-    np.testing.assert_allclose(probs, np.mean([p for _, p in marginal.values()], axis=0))
+    # a world's probability is the mean of its tracks' mode-k probabilities before the
+    # single-agent ranking, which swaps two of them track by track
+    from hgcrn_jax.graph.build import build_graph
+    from hgcrn_jax.io.formats import read_any
+
+    arrays, _ = build_graph(*read_any(av2_sample_dir), fc.cfg.graph)
+    _, ranked = fc.predict_arrays(arrays)
+    _, plain = fc.predict_arrays(arrays, top_mode="probability")
+    ids = [str(t) for t in arrays["agent_track_id"]]
+    rows = [ids.index(t) for t in marginal]
+    np.testing.assert_allclose(probs, plain[rows].mean(0))
+    np.testing.assert_allclose(np.sort(ranked[rows], -1), np.sort(plain[rows], -1))

@@ -63,9 +63,10 @@ class Forecaster:
         return Forecaster.from_run(pretrained.path(name))
 
     def predict_arrays(
-        self, arrays: dict[str, np.ndarray], source: str = "<arrays>"
+        self, arrays: dict[str, np.ndarray], source: str = "<arrays>", top_mode: str | None = None
     ) -> tuple[np.ndarray, np.ndarray]:
-        """One scenario's schema arrays -> (A, K, F, 2) scenario frame, (A, K) probabilities.
+        """One scenario's schema arrays -> (A, K, F, 2) scenario frame, (A, K) probabilities
+        (the top mode ranked by ``top_mode``, the model's ``model.top_mode`` where None).
         Arrays of another schema version or graph configuration are refused
         (SchemaMismatchError), as the CLI refuses such shards, and so are NaN or infinite
         values in any array the model or the city frame reads (InvalidValuesError naming
@@ -77,7 +78,7 @@ class Forecaster:
         budgets = pick_bucket(rows, m.buckets) if m.buckets else full_budgets(rows, 1)
         traj, scores = m.predict(m.params, pack(rows, budgets))
         traj = np.asarray(traj)[0]
-        return traj, m.probabilities(traj, scores[0])
+        return traj, m.probabilities(traj, scores[0], top_mode)
 
     def forecast(
         self, scenario_dir: str | Path, all_agents: bool = False
@@ -115,7 +116,8 @@ def _worlds_of(
     fc: Forecaster, scen: Scenario, lmap: LaneMap, source: str
 ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
     arrays, _ = build_graph(scen, lmap, fc.cfg.graph, source=source)
-    traj, prob = fc.predict_arrays(arrays, source)
+    # a world's probability is its own: not the single-agent ranking's swap, agent by agent
+    traj, prob = fc.predict_arrays(arrays, source, top_mode="probability")
     city = to_city(traj[None], arrays["origin"][None], arrays["rotation"][None])[0]
     actors = world_actors({k: v[None] for k, v in arrays.items()})[0]
     _, world_probs = index_joined(traj[None], prob[None], actors[None])

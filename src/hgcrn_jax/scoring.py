@@ -232,10 +232,11 @@ def evaluate(
     top_mode = top_mode or cfg.model.top_mode
     data, skipped, raw = data_for(cfg)
     if len(models) == 1:
-        traj, probs = _forecast_one(models[0], data, top_mode, plain_risk)
+        traj, probs, unranked = _forecast_one(models[0], data, top_mode, plain_risk)
     else:  # members as they score; the top mode is chosen among the cluster centres
         m_traj, m_probs, _ = predict_members(models, lambda c: data_for(c)[0])
         traj, probs = forecast(m_traj, m_probs, data, cluster_mode, cluster_weights, top_mode)
+        unranked = probs
     cut = truncation(data)
     if cut["scenes"]:
         log(
@@ -262,7 +263,7 @@ def evaluate(
         "metrics": score(data, traj, probs, cfg.graph.lane_radius),
     }
     city = to_city(traj, data["origin"], data["rotation"])  # (S, A, K, F, 2)
-    world_probs = _add_worlds(res, traj, probs, data) if task == "multi_world" else None
+    world_probs = _add_worlds(res, traj, unranked, data) if task == "multi_world" else None
     if submission is not None:
         rows = _write_submission(submission, data, city, probs, all_scored, world_probs)
         res["submission"] = {"path": str(submission), "rows": rows}
@@ -276,7 +277,10 @@ def evaluate(
 def _add_worlds(res: dict, traj: np.ndarray, probs: np.ndarray, data) -> np.ndarray:
     """Score the K worlds of every scene's scored actors (the model's per-agent modes
     joined by index, ``worlds.index_joined``) and constant velocity's one world into
-    ``res["worlds"]``; returns the worlds' probabilities (S, K)."""
+    ``res["worlds"]``; returns the worlds' probabilities (S, K). ``probs`` are the
+    softmax of the scores before the single-agent top-mode ranking, which swaps two
+    modes' probabilities agent by agent: a world's probability is its own, and a worlds
+    decoder's (``model.decoder=worlds``) are the same for every actor of a scene."""
     worlds, world_probs = index_joined(traj, probs, world_actors(data))
     res["task"] = "multi_world"
     res["worlds"] = {
@@ -289,13 +293,15 @@ def _add_worlds(res: dict, traj: np.ndarray, probs: np.ndarray, data) -> np.ndar
 
 
 def _forecast_one(model, data: dict[str, np.ndarray], top_mode: str, plain_risk: bool):
-    """One model's forecasts (S, A, K, F, 2) and probabilities (S, A, K) of a split."""
+    """One model's forecasts (S, A, K, F, 2), probabilities (S, A, K) of a split, and
+    the probabilities before the top mode's ranking (``prediction.probabilities``)."""
     n = len(data["agent_mask"])
     bar = tqdm(total=n, desc="predict", unit="scen", file=sys.stderr, disable=None)
     traj, scores = predict_split(model.predict, model.params, data, model.budgets, progress=bar)
     bar.close()
     top_t = None if plain_risk else model.top_mode_temperature
-    return traj, probabilities(traj, scores, model.temperature, top_mode, top_t)
+    ranked = probabilities(traj, scores, model.temperature, top_mode, top_t)
+    return traj, ranked, probabilities(traj, scores, model.temperature, "probability")
 
 
 def _ensemble_info(runs, models, data_for, cluster_mode: str, cluster_weights: str) -> dict:
