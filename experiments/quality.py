@@ -34,7 +34,7 @@ from hgcrn_jax.training import train
 # Each row adds one change to the row before it (or to the row it names), from the
 # paper's decoder and loss on the data as it is now to the default recipe.
 STEPS: list[tuple[str, str, str] | tuple[str, str, str, str]] = [
-    # (row name, the override it adds, what it changes[, the row it builds on])
+    # (row name, the overrides it adds, what it changes[, the row it builds on])
     ("paper_baseline", "", "the paper's decoder and max-margin scores, every agent in the loss"),
     (
         "anchored",
@@ -68,6 +68,20 @@ STEPS: list[tuple[str, str, str] | tuple[str, str, str, str]] = [
         "lane_goals + the pointer weighs the 128 lane nodes nearest the CV endpoint, not all",
     ),
     (
+        "kinematic",
+        "model.decoder=kinematic",
+        "lane_candidates + the decoder reads the acceleration: its constant-acceleration"
+        " path is a goal candidate and the prior path",
+        "lane_candidates",
+    ),
+    (
+        "worlds",
+        "model.decoder=worlds train.wta=scene",
+        "lane_candidates + one score per world from a scene-level head, joint"
+        " winner-takes-all (the multi-agent track)",
+        "lane_candidates",
+    ),
+    (
         "road_all",
         "train.road_lanes=all",
         "top_mode + the on-road term against every lane piece of the crop, not the reachable",
@@ -92,9 +106,9 @@ def _rows() -> dict[str, tuple[str, list[str], str]]:
     for name, change, what, *after in STEPS:
         if after:
             extra = list(rows[after[0]][1])
-        if change:
-            key = change.split("=")[0]
-            extra = [e for e in extra if not e.startswith(key + "=")] + [change]
+        for one in change.split():
+            key = one.split("=")[0]
+            extra = [e for e in extra if not e.startswith(key + "=")] + [one]
         rows[name] = ("tiny", list(extra), what)
     return rows
 
@@ -281,7 +295,8 @@ def main(argv: list[str] | None = None) -> int:
         "`backwards_modes`: the share of modes of moving agents that end behind the "
         "agent's current position (`metrics`). The rows up to smooth_paths rank modes by "
         "probability; top_mode builds on road (smooth_paths measured worse); lane_goals "
-        "and road_all each build on top_mode, lane_candidates on lane_goals. The default "
+        "and road_all each build on top_mode, lane_candidates on lane_goals, kinematic and "
+        "worlds on lane_candidates. The default "
         f"recipe (what `make train` trains): {DEFAULT_ROW}; {STANDARD_ROW} is the standard "
         "recipe (`make standard`: the standard preset, the default recipe at d=64, 3 GCM "
         "layers and 24 epochs). The @1 columns of "

@@ -684,3 +684,57 @@ def test_the_quality_table_resumes_keeping_what_it_measured(tmp_path, monkeypatc
     assert "--seeds 0 1 2`" in md and md.count("| anchored | ") == 2  # val and test
     assert quality.main([*argv, "--seeds", "5", "--table-only"]) == 0  # nothing trained
     assert len(trained) == 6 and out.with_suffix(".md").read_text() == md
+
+
+def test_the_multi_world_table_checks_the_tracks_targets(tmp_path, monkeypatch):
+    """Through fakes of the training and of eval: the table holds constant velocity and
+    both models, the targets are judged on the seeds' spread, and a second invocation reads
+    each run's kept world metrics instead of evaluating again."""
+    from experiments import multi_world as mw
+    from hgcrn_jax.world_metrics import WORLD_COLUMNS
+
+    def worlds(level):
+        m = {c: level for c in WORLD_COLUMNS}
+        return {**m, "scenes": 3, "actors": 7}
+
+    def fake_run_one(row, seed, data, runs, log):
+        (runs / f"{row}-s{seed}").mkdir(parents=True, exist_ok=True)
+        focal = {"model/focal": {"minFDE@1": 10.0 + 0.1 * seed, "minFDE@6": 5.0}}
+        return {"val": focal, "test": focal}
+
+    evaluated = []
+
+    def fake_evaluate(run, data, log, task):
+        evaluated.append((run.name, data.name))
+        joint = run.name.startswith(mw.JOINT)
+        seed = int(run.name.rsplit("-s", 1)[1])
+        model = worlds((1.0 if joint else 2.0) + 0.01 * seed)
+        model["actorCR@6"] = 0.02 if joint else 0.05
+        return {"worlds": {"model": model, "constant_velocity": worlds(3.0)}}
+
+    monkeypatch.setattr(mw.quality, "run_one", fake_run_one)
+    monkeypatch.setattr(mw, "evaluate", fake_evaluate)
+    out = tmp_path / "multi_world"
+    argv = ["--seeds", "0", "1", "--runs", str(tmp_path / "runs"), "--out", str(out)]
+    assert mw.main(argv) == 0
+    assert len(evaluated) == 2 * 2 * 2  # rows x seeds x splits
+    md = out.with_suffix(".md").read_text()
+    assert "| constant velocity (one world) | - | 3.000" in md
+    assert "| joint decoder (worlds) | 2 | 1.005 ± 0.007" in md
+    assert "| modes joined by index (default recipe) | 2 | 2.005 ± 0.007" in md
+    assert "| joint < joined on avgMinFDE@6, outside the seed spread | yes |" in md
+    assert "| joint actorCR@6 <= half the joined | yes |" in md  # 0.02 vs 0.05
+    assert "| focal minFDE@1 within the seed spread of the marginal model's | yes |" in md
+    # the joint model worse than the baseline: the target is not met
+    checks = dict(
+        (t, ok)
+        for t, ok, _ in mw.targets(
+            {
+                mw.MARGINAL: json.loads(out.with_suffix(".json").read_text())[mw.JOINT],
+                mw.JOINT: json.loads(out.with_suffix(".json").read_text())[mw.MARGINAL],
+            }
+        )
+    )
+    assert not checks["joint < joined on avgMinFDE@6, outside the seed spread"]
+    assert mw.main(argv) == 0 and len(evaluated) == 8  # kept in each run's folder
+    assert out.with_suffix(".md").read_text() == md
