@@ -19,6 +19,7 @@ import hashlib
 import json
 import math
 import os
+import platform
 import shutil
 import sys
 import time
@@ -58,6 +59,24 @@ def run_settings(seconds: float, warmup: float) -> dict:
         "sumo_version": sumo_version(),
         "sim_code": digest.hexdigest()[:16],
     }
+
+
+# what parses, resamples and windows the FCD: a one-ulp change in one of them can move a
+# focal pick across a threshold, so two splits that differ can be told apart by them
+NUMERIC_PACKAGES = ("numpy", "pandas", "pyarrow", "scipy")
+
+
+def numeric_packages() -> dict[str, str | None]:
+    """The Python version and those of ``NUMERIC_PACKAGES`` this split was made with."""
+    from importlib import metadata
+
+    def version(name: str) -> str | None:
+        try:
+            return metadata.version(name)
+        except metadata.PackageNotFoundError:
+            return None
+
+    return {"python": platform.python_version(), **{p: version(p) for p in NUMERIC_PACKAGES}}
 
 
 def _run_job(args: tuple[str, int, str, str, int, float, float]) -> dict | tuple[str, int, str]:
@@ -206,6 +225,7 @@ def make_split(
         "runs": runs,
         "skipped": skipped,
         "sumo_version": sumo_version(),
+        "packages": numeric_packages(),
         "sim_seconds_per_run": seconds,
         "run_settings": settings,
         "window": asdict(WindowConfig(warmup_s=warmup)),

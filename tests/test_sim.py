@@ -170,6 +170,8 @@ def test_a_rerun_with_other_settings_simulates_again_and_keeps_only_its_scenes(
     work = tmp_path / "work"
     m = job.make_split("test", n, tmp_path, work, 33.0, 1, 0, None)
     assert m["run_settings"]["sim_seconds"] == 33.0 and len(calls) == 1
+    # the numeric libraries it was made with, which a differing split can be traced to
+    assert m["packages"]["numpy"] == np.__version__ and m["packages"]["python"]
     # other run length: the marker's scenarios are not this run's
     m = job.make_split("test", n, tmp_path, work, 40.0, 1, 0, None)
     assert calls == [33.0, 40.0] and m["run_settings"]["sim_seconds"] == 40.0
