@@ -82,6 +82,24 @@ def _plot(case: bh.Case, traj, prob, label: str, outcomes, plot_dir: Path) -> No
     plot_scenario(scen, case.lane_map, traj, prob, plot_dir / f"{case.name}-{name}.png", title)
 
 
+def _kept(stored: Path, measured: list[str]) -> dict[str, list[dict]]:
+    """The rows of ``stored`` (a JSON this script wrote) of models other than
+    ``measured``, by model, in its order (a missing measurement read back as NaN)."""
+    import json
+
+    if not stored.is_file():
+        return {}
+    old = json.loads(stored.read_text())
+    out: dict[str, list[dict]] = {}
+    for r in old["rows"]:
+        if r["model"] not in measured:
+            nan = r["measured"] is None
+            out.setdefault(r["model"], []).append(
+                {**r, "measured": math.nan if nan else r["measured"]}
+            )
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     quiet_checkpoint_logs()
     ap = parser(__doc__)
@@ -96,6 +114,12 @@ def main(argv: list[str] | None = None) -> int:
     add_shared(ap, "out", Path("experiments/results/behaviour"))
     ap.add_argument("--plot-dir", type=Path, default=None, help="a figure per case and model")
     ap.add_argument("--scenes", type=Path, default=None, help="write the scenes (AV2 folders)")
+    ap.add_argument(
+        "--keep",
+        action="store_true",
+        help="keep the rows of --out's JSON of models not measured now (the runs of a "
+        "recipe before a change, whose folders are gone): a before/after in one table",
+    )
     args = ap.parse_args(argv)
     runs = [r for r in DEFAULT_RUNS if r.is_dir()] if args.runs is None else args.runs
     cases = bh.suite()
@@ -118,6 +142,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {err}", file=sys.stderr)
         return 2
     labels = [label for label, _ in models]
+    kept = _kept(args.out.with_suffix(".json"), labels) if args.keep else {}
+    for label, old in kept.items():
+        labels.append(label)
+        rows += old
     lines = [
         "# The behaviour suite: hand-made scenes the history and the map alone decide",
         "",
@@ -135,7 +163,10 @@ def main(argv: list[str] | None = None) -> int:
         "and the parked car and must fail the braking and "
         "leader ones.",
         "",
-        "Models: " + ", ".join(labels[1:]) + ("" if runs else " (no default-recipe run found)"),
+        "Models: "
+        + ", ".join(labels[1:])
+        + ("" if runs else " (no default-recipe run found)")
+        + (f"; kept from the table before: {', '.join(kept)}" if kept else ""),
         "",
         *table(rows, labels),
     ]

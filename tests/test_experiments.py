@@ -446,6 +446,17 @@ def test_the_behaviour_table_has_a_row_per_case_check_and_model(tmp_path, capsys
     md = out.with_suffix(".md").read_text()
     assert "| braking_12_2 | top mode stop point | constant velocity (reference) |" in md
     assert "**FAIL**" in md and "| pass |" in md
+    # --keep: the rows of a model not measured now stay, beside those measured again
+    old = json.loads(out.with_suffix(".json").read_text())
+    gone = [{**r, "model": "runs/before-s0"} for r in old["rows"]]
+    old["rows"] += gone
+    out.with_suffix(".json").write_text(json.dumps(old))
+    assert behaviour_main(["--no-shipped", "--runs", "--out", str(out), "--keep"]) == 0
+    res = json.loads(out.with_suffix(".json").read_text())
+    assert res["models"] == [REFERENCE, "runs/before-s0"] and len(res["rows"]) == 2 * len(checks)
+    assert "kept from the table before: runs/before-s0" in out.with_suffix(".md").read_text()
+    assert behaviour_main(["--no-shipped", "--runs", "--out", str(out)]) == 0  # not kept
+    assert json.loads(out.with_suffix(".json").read_text())["models"] == [REFERENCE]
     # a run folder that is not there: one line, exit 2
     missing = tmp_path / "nope"
     assert behaviour_main(["--no-shipped", "--runs", str(missing), "--out", str(out)]) == 2
