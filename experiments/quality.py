@@ -77,9 +77,9 @@ STEPS: list[tuple[str, str, str] | tuple[str, str, str, str]] = [
     (
         "worlds",
         "model.decoder=worlds train.wta=scene",
-        "lane_candidates + one score per world from a scene-level head, joint"
+        "kinematic + one score per world from a scene-level head, joint"
         " winner-takes-all (the multi-agent track)",
-        "lane_candidates",
+        "kinematic",
     ),
     (
         "road_all",
@@ -88,7 +88,7 @@ STEPS: list[tuple[str, str, str] | tuple[str, str, str, str]] = [
         "top_mode",
     ),
 ]
-DEFAULT_ROW = "lane_candidates"  # the default recipe: what `make train` trains
+DEFAULT_ROW = "kinematic"  # the default recipe: what `make train` trains
 PAPER = [  # every default the rows below change, set back to the paper's
     "model.decoder=paper",
     "model.local_motion=false",
@@ -295,8 +295,8 @@ def main(argv: list[str] | None = None) -> int:
         "`backwards_modes`: the share of modes of moving agents that end behind the "
         "agent's current position (`metrics`). The rows up to smooth_paths rank modes by "
         "probability; top_mode builds on road (smooth_paths measured worse); lane_goals "
-        "and road_all each build on top_mode, lane_candidates on lane_goals, kinematic and "
-        "worlds on lane_candidates. The default "
+        "and road_all each build on top_mode, lane_candidates on lane_goals, kinematic on "
+        "lane_candidates, worlds on kinematic. The default "
         f"recipe (what `make train` trains): {DEFAULT_ROW}; {STANDARD_ROW} is the standard "
         "recipe (`make standard`: the standard preset, the default recipe at d=64, 3 GCM "
         "layers and 24 epochs). The @1 columns of "

@@ -238,15 +238,15 @@ class ModelConfig:
         gate: the spatio-temporal gate g(H, M): sum | max.
         map_encoder: the lane-graph encoder.
         motion_encoder: gru | none (a linear embedding of the state).
-        decoder: lanes (anchored, each mode's goal drawn toward lane nodes by a
-            pointer) | kinematic (lanes reading the acceleration too, its
-            constant-acceleration path a candidate and the prior) | worlds (lanes with
-            one score per world, mode k of every agent of a scene, from a scene-level
-            head: the multi-agent track, with train.wta=scene) | anchored (agent frame,
-            constant-velocity prior) | smooth (anchored, paths in a Bernstein basis) |
-            paper. The default is the one ``experiments/results/quality.md`` measured
-            best.
-        lane_candidates: decoder=lanes: lane nodes of its scene each agent's goal
+        decoder: kinematic (the default: lanes reading the acceleration too, its
+            constant-acceleration path a goal candidate and the prior path) | lanes
+            (anchored, each mode's goal drawn toward lane nodes by a pointer) | worlds
+            (kinematic with one score per world, mode k of every agent of a scene, from
+            a scene-level head: the multi-agent track, with train.wta=scene) | anchored
+            (agent frame, constant-velocity prior) | smooth (anchored, paths in a
+            Bernstein basis) | paper. ``experiments/results/quality.md`` and
+            ``behaviour.md`` measure them.
+        lane_candidates: decoder=lanes, kinematic, worlds: lane nodes of its scene each agent's goal
             pointer weighs, the nearest its constant-velocity endpoint (0, or at least
             graph.max_lanes: all); it bounds the decoder's memory at the av2 preset
             (``experiments/results/lane_candidates.md``).
@@ -275,7 +275,7 @@ class ModelConfig:
     gate: str = "sum"
     map_encoder: str = "sage"
     motion_encoder: str = "gru"
-    decoder: str = "lanes"
+    decoder: str = "kinematic"
     lane_candidates: int = 512
     dynamic: bool = True
     recurrent: bool = True

@@ -16,7 +16,7 @@ Four are registered (``model.parts``) under the names ``model.decoder`` takes:
   see the current velocity must learn it back from features to extrapolate at all (the
   paper's decoder put the most probable goal at a third of the distance a car would
   actually drive). The branches see the agent's local velocity and heading besides H_P^0.
-- ``lanes`` (the default): ``anchored`` with each mode's goal anchored on the lane graph instead of
+- ``lanes``: ``anchored`` with each mode's goal anchored on the lane graph instead of
   on the constant-velocity endpoint alone: mode k points, by a softmax over the lane
   nodes of the agent's own scene and the constant-velocity endpoint (one more
   candidate), at where it goes, and the goal head adds an offset to that point. A
@@ -27,7 +27,7 @@ Four are registered (``model.parts``) under the names ``model.decoder`` takes:
   distance from the constant-velocity endpoint (a learnt width per mode), so an
   untrained pointer sits near that endpoint, pulled towards the lane nodes around it; a
   pair MLP of the agent's embedding, the lane node's and their offset learns the rest.
-- ``kinematic``: ``lanes`` that also reads the agent's acceleration. Its longitudinal
+- ``kinematic`` (the default): ``lanes`` that also reads the agent's acceleration. Its longitudinal
   acceleration over the last second (the mean velocity of the last snapshot's steps
   against the one before, from the observed displacements) is a feature of every
   branch; the constant-acceleration extrapolation (held at rest once a braking agent
@@ -36,7 +36,7 @@ Four are registered (``model.parts``) under the names ``model.decoder`` takes:
   current velocity extrapolates a braking car past its stop point and must learn a
   cruising car's steadiness back from the encoder's features; with the acceleration
   beside the velocity the history's own kinematics can decide both.
-- ``worlds``: ``lanes`` for the multi-agent track (train it with ``train.wta=scene``):
+- ``worlds``: ``kinematic`` for the multi-agent track (train it with ``train.wta=scene``):
   world k of a scene is mode k of every agent in it, and one score per world comes from
   a scene-level head over the agents' mode-k embeddings (``AnchoredDecoder.world_head``),
   so all the agents of a scene share its K probabilities. Per-agent scores joined by

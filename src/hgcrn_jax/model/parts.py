@@ -41,5 +41,9 @@ register("decoder", "paper", PaperDecoder)
 register("decoder", "smooth", partial(AnchoredDecoder, path_degree=PATH_DEGREE))
 register("decoder", "lanes", partial(AnchoredDecoder, lane_goals=True))
 register("decoder", "kinematic", partial(AnchoredDecoder, lane_goals=True, kinematic=True))
-register("decoder", "worlds", partial(AnchoredDecoder, lane_goals=True, world_scores=True))
+register(
+    "decoder",
+    "worlds",
+    partial(AnchoredDecoder, lane_goals=True, kinematic=True, world_scores=True),
+)
 register("loss", "hgcrn", loss_fn)
