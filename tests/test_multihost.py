@@ -16,6 +16,7 @@ import jax
 import numpy as np
 import orbax.checkpoint as ocp
 import pytest
+from conftest import TEST_XLA_FLAGS
 
 from hgcrn_jax.checkpoints import checkpoint_managers, close, restore
 from hgcrn_jax.distributed import Cluster
@@ -106,7 +107,7 @@ def _two_processes(script: str, args, timeout: float) -> tuple[list, list[tuple[
     port, process id, then ``args(i)``), one CPU device each and no JAX_* variables of
     ours; return the processes and their (stdout, stderr)."""
     env = {k: v for k, v in os.environ.items() if not k.startswith("JAX_")}
-    env = {**env, "XLA_FLAGS": "--xla_force_host_platform_device_count=1"}
+    env = {**env, "XLA_FLAGS": f"--xla_force_host_platform_device_count=1 {TEST_XLA_FLAGS}"}
     port = str(_free_port())
     procs = [
         subprocess.Popen(

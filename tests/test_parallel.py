@@ -10,6 +10,7 @@ import subprocess
 import sys
 
 import numpy as np
+from conftest import TEST_XLA_FLAGS
 
 SCRIPT = """
 import json, sys
@@ -70,7 +71,7 @@ print(json.dumps({"same_init": same_init, "losses": losses, "param_diff": max(di
 def test_two_devices_train_like_one(tiny_processed):
     """One subprocess: the step on the same global batches. A streamed data-parallel run
     that checkpoints, stops and resumes is tested over two processes (test_multihost)."""
-    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
+    env = {**os.environ, "XLA_FLAGS": f"--xla_force_host_platform_device_count=2 {TEST_XLA_FLAGS}"}
     out = subprocess.run(
         [sys.executable, "-c", SCRIPT, str(tiny_processed / "train")],
         capture_output=True,
