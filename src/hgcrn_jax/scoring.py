@@ -263,7 +263,8 @@ def evaluate(
         "metrics": score(data, traj, probs, cfg.graph.lane_radius),
     }
     city = to_city(traj, data["origin"], data["rotation"])  # (S, A, K, F, 2)
-    world_probs = _add_worlds(res, traj, unranked, data) if task == "multi_world" else None
+    joint = cfg.model.decoder == "worlds"
+    world_probs = _add_worlds(res, traj, unranked, data, joint) if task == "multi_world" else None
     if submission is not None:
         rows = _write_submission(submission, data, city, probs, all_scored, world_probs)
         res["submission"] = {"path": str(submission), "rows": rows}
@@ -274,7 +275,9 @@ def evaluate(
     return res
 
 
-def _add_worlds(res: dict, traj: np.ndarray, probs: np.ndarray, data) -> np.ndarray:
+def _add_worlds(
+    res: dict, traj: np.ndarray, probs: np.ndarray, data, joint: bool = False
+) -> np.ndarray:
     """Score the K worlds of every scene's scored actors (the model's per-agent modes
     joined by index, ``worlds.index_joined``) and constant velocity's one world into
     ``res["worlds"]``; returns the worlds' probabilities (S, K). ``probs`` are the
@@ -286,8 +289,9 @@ def _add_worlds(res: dict, traj: np.ndarray, probs: np.ndarray, data) -> np.ndar
     res["worlds"] = {
         "model": score_worlds(data, worlds, world_probs),
         "constant_velocity": score_worlds(data, *constant_velocity_world(data)),
-        "model_worlds": "index_joined: world k = every actor's mode k, its probability "
-        "the mean of theirs",
+        "model_worlds": "joint: the worlds decoder's own, one score per world"
+        if joint
+        else "index_joined: world k = every actor's mode k, its probability the mean of theirs",
     }
     return world_probs
 
