@@ -1,6 +1,6 @@
 """Goal-based decoders (section V-D): goal, regression and score branches (MLPs).
 
-Four are registered (``model.parts``) under the names ``model.decoder`` takes:
+Six are registered (``model.parts``) under the names ``model.decoder`` takes:
 
 - ``paper``: the paper's decoder as written. The goal branch maps H_P^0 to K goals, as
   offsets from the agent's current position along the scenario frame's axes; the
