@@ -14,6 +14,7 @@ folders (``eval --data`` reads them).
 
 from __future__ import annotations
 
+import json
 import math
 import sys
 from dataclasses import asdict, replace
@@ -85,8 +86,6 @@ def _plot(case: bh.Case, traj, prob, label: str, outcomes, plot_dir: Path) -> No
 def _kept(stored: Path, measured: list[str]) -> dict[str, list[dict]]:
     """The rows of ``stored`` (a JSON this script wrote) of models other than
     ``measured``, by model, in its order (a missing measurement read back as NaN)."""
-    import json
-
     if not stored.is_file():
         return {}
     old = json.loads(stored.read_text())

@@ -169,6 +169,11 @@ class Lanes(NamedTuple):
     # (N,) the scene of each agent row (B where none); None: rows are the B*A slots
     scene: jax.Array | None = None
 
+    def row_scenes(self, n: int) -> jax.Array:
+        """(n,) the scene of each of the decoder's n agent rows."""
+        B = self.rows.shape[0]
+        return jnp.arange(n) // (n // B) if self.scene is None else self.scene
+
 
 class LaneAnchor(nn.Module):
     """Each mode's anchor (N, K, 2) in the agent's frame, 10 m units: a softmax-weighted
@@ -191,7 +196,7 @@ class LaneAnchor(nn.Module):
         d, K = self.hidden, self.num_modes
         B, L = lanes.rows.shape
         N, Nl = x.shape[0], lanes.h.shape[0]
-        scene = jnp.arange(N) // (N // B) if lanes.scene is None else lanes.scene  # (N,)
+        scene = lanes.row_scenes(N)  # (N,)
         # the packed lane row of each slot of each agent's own scene (N_l: empty slot, or
         # no scene), which reads zeros and False
         rows = jnp.take(lanes.rows, scene, axis=0, mode="fill", fill_value=Nl)  # (N, L)
@@ -318,7 +323,7 @@ class AnchoredDecoder(nn.Module):
         d = self.hidden
         B = lanes.rows.shape[0]
         N = zt.shape[0]
-        scene = jnp.arange(N) // (N // B) if lanes.scene is None else lanes.scene  # (N,)
+        scene = lanes.row_scenes(N)  # (N,)
         e = MLP((d, d), final_act=True, name="world_embed")(zt)  # (N, K, d), >= 0
         pooled = jax.ops.segment_max(e, scene, num_segments=B + 1)  # (B + 1, K, d)
         pooled = jnp.where(jnp.isfinite(pooled), pooled, 0.0)  # a scene without agents
