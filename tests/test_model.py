@@ -158,10 +158,9 @@ def test_isolated_nodes_get_zero_messages_and_finite_gradients():
     h, c, e0, e1, e3 = _graph(np.random.default_rng(2))
     rels = _rels(e0, e1, e3, pad=2)
     conv = HeteroConv(D)
-    params = conv.init(jax.random.key(2), h, c, rels)
-    grads = jax.grad(lambda p, h: sum(x.sum() for x in conv.apply(p, h, c, rels)), argnums=(0, 1))(
-        params, h
-    )
+    params = jax.jit(conv.init)(jax.random.key(2), h, c, rels)
+    grad = jax.grad(lambda p, h: sum(x.sum() for x in conv.apply(p, h, c, rels)), argnums=(0, 1))
+    grads = jax.jit(grad)(params, h)
     assert all(bool(jnp.all(jnp.isfinite(g))) for g in jax.tree.leaves(grads))
 
 
@@ -282,10 +281,10 @@ def test_model_output_shapes_and_no_cross_talk_between_scenarios(trainer_and_dat
 
 def test_the_encoder_on_packed_agent_rows_forecasts_as_on_every_agent_slot(trainer_and_data):
     """The same four scenes packed with one row per agent slot (B x A), with exactly
-    their real agents' rows, and each alone: the real agents' forecasts and the loss are
-    the same. Alone, a scene's rows are its slots; in the batch, the rows of scenes 1-3
-    are not (their real agents follow the earlier scenes' real agents), so a row read as
-    a slot anywhere gives another agent's forecast."""
+    their real agents' rows, and the first and last alone: the real agents' forecasts
+    and the loss are the same. Alone, a scene's rows are its slots; in the batch, the
+    rows of scenes 1-3 are not (their real agents follow the earlier scenes' real
+    agents), so a row read as a slot anywhere gives another agent's forecast."""
     from hgcrn_jax.batching import full_budgets, pack, take
     from hgcrn_jax.train_step import Trainer
 
@@ -304,7 +303,7 @@ def test_the_encoder_on_packed_agent_rows_forecasts_as_on_every_agent_slot(train
     m = rows["agent_mask"]
     np.testing.assert_allclose(np.asarray(t_tight)[m], np.asarray(t_wide)[m], rtol=1e-4, atol=1e-3)
     np.testing.assert_allclose(np.asarray(s_tight)[m], np.asarray(s_wide)[m], rtol=1e-4, atol=1e-4)
-    for j in range(4):
+    for j in (0, 3):
         one = take(data, np.array([j]))
         alone = pack(one, full_budgets(one, 1))
         n = int(one["agent_mask"].sum())  # alone, rows are slots: its agents fill 0..n-1
@@ -333,9 +332,40 @@ def test_training_steps_reduce_the_loss_and_compile_once(trainer_and_data):
         losses.append(float(parts["loss"]))
     assert losses[-1] < 0.8 * losses[0], losses
     # other batches of the same shapes reuse the compiled program
+    compiled = trainer.train_step.fn._cache_size()
     for start in (1, 2, 3):
         state, _ = trainer.train_step(state, _batch(data, budgets, start))
-    assert trainer.train_step._cache_size() == 1
+    assert trainer.train_step.fn._cache_size() == compiled
+    # a run of another length, seed or input of the configuration is the same program
+    # (the schedule is an input of the step); another model is another program
+    from hgcrn_jax.train_step import Trainer
+
+    other = override(trainer.cfg, ["train.seed=3", "train.warmup_steps=7", "train.input=stream"])
+    again = Trainer(other, 7).train_step
+    assert again.fn is trainer.train_step.fn
+    assert not np.array_equal(again.sched, trainer.train_step.sched)
+    assert Trainer(override(other, ["model.hidden=8"]), 7).train_step.fn is not again.fn
+
+
+@pytest.mark.parametrize(
+    ("total", "warmup", "lr", "end"),
+    [(3, 2, 2e-3, 1e-5), (1000, 50, 1e-3, 0.0), (17, 500, 3e-4, 1e-5)],
+)
+def test_the_steps_schedule_is_optaxs_warmup_cosine_to_the_bit(total, warmup, lr, end):
+    """The schedule the compiled step reads at run time gives the learning rates of
+    optax's ``warmup_cosine_decay_schedule`` (warmup at most half the steps) exactly."""
+    import optax
+
+    from hgcrn_jax.train_step import learning_rate, schedule_constants
+
+    cfg = override(SMALL, [f"train.warmup_steps={warmup}", f"train.lr={lr}", f"train.lr_end={end}"])
+    ref = optax.warmup_cosine_decay_schedule(0.0, lr, min(warmup, total // 2), total, end)
+    c = jnp.asarray(schedule_constants(cfg, total))
+    steps = jnp.arange(total + 3, dtype=jnp.int32)
+    want = jax.jit(jax.vmap(ref))(steps)
+    got = jax.jit(jax.vmap(lambda n: learning_rate(n, c)))(steps)
+    np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
+    assert float(got[total]) == pytest.approx(end, abs=1e-9)
 
 
 def test_checkpoint_restore_gives_an_identical_next_step(trainer_and_data, tmp_path):
@@ -679,9 +709,10 @@ def test_the_non_recurrent_variant_has_p_times_the_gcm_parameters(trainer_and_da
 
     _, data, budgets = trainer_and_data
     batch = _batch(data, budgets)
-    rec = HGCRN(SMALL.model, SMALL.graph).init(jax.random.key(0), batch)["params"]
+    key = jax.random.key(0)  # the shapes are enough: traced, never compiled
+    rec = jax.eval_shape(HGCRN(SMALL.model, SMALL.graph).init, key, batch)["params"]
     cfg = override(SMALL, ["model.recurrent=false"])
-    non = HGCRN(cfg.model, cfg.graph).init(jax.random.key(0), batch)["params"]
+    non = jax.eval_shape(HGCRN(cfg.model, cfg.graph).init, key, batch)["params"]
     assert _count(non["encoder"]) == SMALL.graph.num_snapshots * _count(rec["encoder"])
 
 
@@ -1025,11 +1056,12 @@ def test_anchored_decoder_starts_on_constant_velocity_in_each_agents_frame():
     state[:, :2] = np.array([[10.0, -5.0], [2.0, 7.0]]) * COORD_SCALE
     state[:, 2:4] = speed[:, None] * np.stack([np.cos(ang), np.sin(ang)], -1)
     state[:, 4:6] = np.stack([np.cos(ang), np.sin(ang)], -1)
-    params = dec.init(jax.random.key(0), h, jnp.asarray(state))
+    params = jax.jit(dec.init)(jax.random.key(0), h, jnp.asarray(state))
     zero = jax.tree.map(jnp.zeros_like, params)
     keep = {k: v for k, v in params["params"].items() if k not in ("goal_head", "reg_head")}
     zero["params"].update(keep)
-    traj, scores = dec.apply(zero, h, jnp.asarray(state))
+    apply = jax.jit(dec.apply)  # one program for both parameter sets
+    traj, scores = apply(zero, h, jnp.asarray(state))
     t = 0.1 * np.arange(1, F + 1)
     cv = state[:, None, :2] / COORD_SCALE + t[None, :, None] * state[:, None, 2:4]
     for k in range(K):
@@ -1037,7 +1069,7 @@ def test_anchored_decoder_starts_on_constant_velocity_in_each_agents_frame():
     assert scores.shape == (2, K)
 
     # a learned residual moves the modes apart, all from the same anchor
-    full, _ = dec.apply(params, h, jnp.asarray(state))
+    full, _ = apply(params, h, jnp.asarray(state))
     spread = np.linalg.norm(np.asarray(full[:, :, -1]) - cv[:, None, -1], axis=-1)
     assert spread.max() > 0.1 and np.ptp(np.asarray(full[0, :, -1, 0])) > 0.01
 

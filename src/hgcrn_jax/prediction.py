@@ -7,6 +7,7 @@ the model against, is here too."""
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from dataclasses import replace
 from typing import Any
@@ -27,11 +28,9 @@ def predict_fn(cfg: Config) -> Predict:
     jitted, in the configuration's compute dtype. Only ``schema.model_inputs`` of the
     batch reach the model: the labels never do."""
     from hgcrn_jax.model import registry  # not on import: artifacts load without the model
-    from hgcrn_jax.model.hgcrn import HGCRN
-    from hgcrn_jax.model.precision import forward
 
     registry.check(cfg)  # plugins are loaded by whoever read the configuration
-    apply = jax.jit(forward(HGCRN(cfg.model, cfg.graph), cfg.model.dtype))
+    apply = _apply_program(cfg.model, cfg.graph, registry.resolved(cfg))
 
     def predict(params, batch: dict[str, np.ndarray]):
         return apply(params, schema.model_inputs(batch))
@@ -39,15 +38,48 @@ def predict_fn(cfg: Config) -> Predict:
     return predict
 
 
+@functools.lru_cache(maxsize=16)
+def _apply_program(model_cfg, graph_cfg, parts: tuple):
+    """The jitted forward pass of one model, made once per process: every predictor of
+    that configuration (runs, ensemble members, validation) calls the same function, so
+    it is traced and compiled once per input shape. ``parts`` (``registry.resolved``)
+    keys it too."""
+    from hgcrn_jax.model.hgcrn import HGCRN
+    from hgcrn_jax.model.precision import forward
+
+    del parts
+    return jax.jit(forward(HGCRN(model_cfg, graph_cfg), model_cfg.dtype))
+
+
+@functools.lru_cache(maxsize=16)
+def _init_program(model_cfg, graph_cfg, parts: tuple):
+    """The jitted initialiser of a model's float32 twin, made once per process."""
+    from hgcrn_jax.model.hgcrn import HGCRN
+
+    del parts
+    return jax.jit(HGCRN(replace(model_cfg, dtype="float32"), graph_cfg).init)
+
+
+def _twin_init(cfg: Config):
+    from hgcrn_jax.model import registry
+
+    return _init_program(cfg.model, cfg.graph, registry.resolved(cfg))
+
+
 def init_params(cfg: Config, batch: dict[str, np.ndarray]) -> Any:
     """Fresh parameters of ``cfg`` from a packed batch, seeded by ``train.seed``. They
     are the float32 twin's: the same tree, initialised where every layer sees float32
     (in bfloat16 the layers' carries would change dtype mid-scan)."""
-    from hgcrn_jax.model.hgcrn import HGCRN  # not on import (``predict_fn``)
-
-    twin = HGCRN(replace(cfg.model, dtype="float32"), cfg.graph)
     key = jax.random.key(cfg.train.seed)
-    return jax.jit(twin.init)(key, schema.model_inputs(batch))
+    return _twin_init(cfg)(key, schema.model_inputs(batch))
+
+
+def param_structure(cfg: Config, batch: dict[str, np.ndarray]) -> Any:
+    """The parameter tree ``init_params`` gives, as shapes and dtypes only
+    (``jax.ShapeDtypeStruct`` leaves): what loading trained parameters checks them
+    against, traced without compiling or running the initialiser."""
+    key = jax.random.key(cfg.train.seed)
+    return jax.eval_shape(_twin_init(cfg), key, schema.model_inputs(batch))
 
 
 def constant_velocity(data: dict[str, np.ndarray], num_future: int) -> np.ndarray:

@@ -42,7 +42,7 @@ from hgcrn_jax.errors import (
 )
 from hgcrn_jax.fsutil import ensure_dir, sha256, write_bytes_atomic, write_json_atomic
 from hgcrn_jax.model import registry
-from hgcrn_jax.prediction import init_params, predict_fn
+from hgcrn_jax.prediction import param_structure, predict_fn
 from hgcrn_jax.trained import TrainedModel, empty_batch
 
 CONFIG_FILE = "config.json"
@@ -56,18 +56,23 @@ LOCK_FILE = "train.lock"
 SEP = "/"
 
 
-def flatten(tree) -> dict[str, np.ndarray]:
-    """A nested dict of arrays -> {"a/b/c": array}."""
+def _by_name(tree) -> dict[str, Any]:
+    """A nested dict's leaves by their path name, "a/b/c"."""
     return {
-        SEP.join(str(getattr(k, "key", k)) for k in path): np.asarray(leaf)
+        SEP.join(str(getattr(k, "key", k)) for k in path): leaf
         for path, leaf in jax.tree_util.tree_leaves_with_path(tree)
     }
+
+
+def flatten(tree) -> dict[str, np.ndarray]:
+    """A nested dict of arrays -> {"a/b/c": array}."""
+    return {k: np.asarray(v) for k, v in _by_name(tree).items()}
 
 
 def unflatten(flat: dict[str, np.ndarray], like, source: Path):
     """The arrays of ``flat`` in the structure of the parameter tree ``like``; names and
     shapes must match exactly (SchemaMismatchError otherwise)."""
-    want = flatten(like)
+    want = _by_name(like)  # shapes only: it may be abstract (``prediction.param_structure``)
     if set(want) != set(flat):
         missing, extra = sorted(set(want) - set(flat)), sorted(set(flat) - set(want))
         raise SchemaMismatchError(
@@ -326,7 +331,7 @@ def load_model(
     except ValueError as err:
         raise CorruptFileError(run / CONFIG_FILE, f"cannot build its model ({err})") from err
     temperature, top = load_calibration(run)
-    like = init_params(cfg, empty_batch(cfg, budgets))
+    like = param_structure(cfg, empty_batch(cfg, budgets))
     if (run / PARAMS_FILE).is_file():  # a model folder
         params = unflatten(read_params(run / PARAMS_FILE), like, run / PARAMS_FILE)
         info = {"kind": "packaged", "step": None, "meta": {}}

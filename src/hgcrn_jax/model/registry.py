@@ -114,3 +114,15 @@ def check(cfg) -> None:
     for section, fields_ in PART_FIELDS.items():
         for f in fields_:
             get(f, getattr(getattr(cfg, section), f))
+
+
+def resolved(cfg) -> tuple:
+    """The registered objects behind every part name of ``cfg``: with the configuration,
+    the key of a compiled program (a part registered anew is another program)."""
+    from hgcrn_jax.config import PART_FIELDS
+
+    return tuple(
+        get(f, getattr(getattr(cfg, section), f))
+        for section, fields_ in PART_FIELDS.items()
+        for f in fields_
+    )
