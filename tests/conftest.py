@@ -21,12 +21,12 @@ _CACHE = os.environ.setdefault(
 )
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "-1")
-# XLA's CPU backend compiles without LLVM's optimisation passes: compiling is most of what
-# the tests' tiny programs cost (a tiny training's compilations take ~1.7x as long at the
-# default level), and the passes change how fast a program runs, not what it computes
-# (XLA's own graph passes, fusion included, are the same). Subprocesses get it through
-# ``TEST_XLA_FLAGS``.
-TEST_XLA_FLAGS = "--xla_backend_optimization_level=0"
+# XLA's CPU backend compiles without LLVM's optimisation passes and emits its fusions
+# with the classic LLVM emitters instead of the MLIR ones: compiling is most of what the
+# tests' tiny programs cost, and both change how fast a program runs, not what it
+# computes (XLA's own graph passes, fusion included, are the same).
+# Subprocesses get it through ``TEST_XLA_FLAGS``.
+TEST_XLA_FLAGS = "--xla_backend_optimization_level=0 --xla_cpu_use_fusion_emitters=false"
 os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {TEST_XLA_FLAGS}".strip()
 # the tests compute as the commands do: XLA's CPU flags set before the first computation
 use_xla_flags()

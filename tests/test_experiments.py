@@ -64,8 +64,8 @@ def test_the_quick_modeling_sweep_writes_its_table(tiny_processed, tmp_path, mon
     monkeypatch.setitem(sweeps.SWEEPS, "modeling", small)
     out, runs = tmp_path / "results", tmp_path / "runs"
     argv = ["modeling", "--quick", "--seeds", "0", "--data", str(tiny_processed)]
-    # two variants at a time, in worker processes, as on the 2 cores a sweep runs on
-    assert run_main([*argv, "--runs", str(runs), "--out", str(out), "--jobs", "2"]) == 0
+    # in this process (--jobs 2's worker processes: the harness test)
+    assert run_main([*argv, "--runs", str(runs), "--out", str(out)]) == 0
     md = (out / "modeling-quick.md").read_text()
     for name in ("HomoGCN-static", "HeteroGCN"):
         assert f"| {name} | 1 |" in md
@@ -612,6 +612,11 @@ def test_the_harness_runner_resumes_skipping_the_finished_cells(tmp_path):
     assert started == [("b", 1)] and trained[-1] == ("b", 1)
     assert trained.count(("a", 0)) == 1 and store[("b", 1)] == "trained b1"
     assert harness.resume(cells, store.get)[1] == []
+    # --jobs 2: the cells in two worker processes, each result handed on in the cells'
+    # order, and nothing started in this process
+    got, started = [], []
+    harness.run_cells([-3, 1, -2], abs, lambda c, r: got.append((c, r)), 2, started.append)
+    assert got == [(-3, 3), (1, 1), (-2, 2)] and started == []
 
 
 def test_the_harness_writes_markdown_and_json_atomically(tmp_path, capsys, monkeypatch):

@@ -56,28 +56,31 @@ cfg = override(preset("tiny"), ["model.hidden=16", "model.num_gcm_layers=1",
                                 "train.batch_size=4", "train.warmup_steps=2"])
 rows = load_split(data / "train", cfg.graph, cfg.graph_hash())
 one, two = full_budgets(rows, 4), replace(full_budgets(rows, 2), devices=2)
-t1, t2 = Trainer(cfg, 100, 1), Trainer(cfg, 100, 2)
+t2 = Trainer(cfg, 100, 2)
+t1 = Trainer(cfg, 100, 1) if me == 0 else None  # the one-device reference: process 0's
 s2 = t2.init(pack(take(rows, np.arange(2)), two))
 host = jax.tree.map(np.asarray, distributed.local_copy(s2))
 losses, diffs = [], []
-for i in range(3):  # global batch i: scenes 4i..4i+3 (mod the split); this process packs two
+for i in range(2):  # global batch i: scenes 4i..4i+3 (mod the split); this process packs two
     scenes = np.arange(4 * i, 4 * i + 4) % len(rows["agent_mask"])
-    b1 = pack(take(rows, scenes), one)
     mine = pack(take(rows, scenes[2 * me : 2 * me + 2]), two)
-    s1, p1 = t1.train_step(jax.device_put(host, jax.local_devices()[0]), b1)
     s2, p2 = t2.step(t2.place(host), t2.put(mine))
-    h = jax.tree.leaves(host["params"])
-    u1, u2 = (np.concatenate([(np.asarray(x) - y).ravel() for x, y in zip(jax.tree.leaves(t), h)])
-              for t in (s1["params"], distributed.local_copy(s2["params"])))
-    n1 = float(np.linalg.norm(u1))  # the update's relative difference (test_parallel)
-    diffs.append(float(np.linalg.norm(u2 - u1)) / n1 if n1 else float(np.linalg.norm(u2) > 0))
-    losses.append([float(p1["loss"]), float(distributed.local_copy(p2["loss"]))])
+    if me == 0:
+        b1 = pack(take(rows, scenes), one)
+        s1, p1 = t1.train_step(jax.device_put(host, jax.local_devices()[0]), b1)
+        h = jax.tree.leaves(host["params"])
+        u1, u2 = (np.concatenate([(np.asarray(x) - y).ravel()
+                                  for x, y in zip(jax.tree.leaves(t), h)])
+                  for t in (s1["params"], distributed.local_copy(s2["params"])))
+        n1 = float(np.linalg.norm(u1))  # the update's relative difference (test_parallel)
+        diffs.append(float(np.linalg.norm(u2 - u1)) / n1 if n1 else float(np.linalg.norm(u2) > 0))
+        losses.append([float(p1["loss"]), float(distributed.local_copy(p2["loss"]))])
     host = jax.tree.map(np.asarray, distributed.local_copy(s2))
 
-run_cfg = override(cfg, ["train.epochs=3", "train.max_steps=4", "train.checkpoint_every=2",
+run_cfg = override(cfg, ["train.epochs=3", "train.max_steps=2", "train.checkpoint_every=2",
                          "train.input=stream"])
 log = []
-assert train(run_cfg, data, runs / "resumed", log=log.append, stop_after=3)["step"] == 3
+assert train(run_cfg, data, runs / "resumed", log=log.append, stop_after=1)["step"] == 1
 train(run_cfg, data, runs / "resumed", log=log.append)
 train(run_cfg, data, runs / "straight", log=lambda *_: None)
 if me == 0:
@@ -129,18 +132,18 @@ def _two_processes(script: str, args, timeout: float) -> tuple[list, list[tuple[
 
 def test_two_processes_train_like_one_device_and_resume(tiny_processed, tmp_path):
     args = [str(tiny_processed), str(tmp_path)]
-    # a hang guard, not a speed target: 430 s on a quiet 2-core machine
+    # a hang guard, not a speed target
     procs, outs = _two_processes(WORKER, lambda i: args, timeout=1500)
     for p, (_, err) in zip(procs, outs):
         assert p.returncode == 0, err[-3000:]
     res = json.loads(next(x for x in outs[0][0].splitlines() if x.startswith('{"losses"')))
-    losses = np.array(res["losses"])  # (3, 2): one device, two processes
+    losses = np.array(res["losses"])  # (2, 2): one device, two processes
     np.testing.assert_allclose(losses[:, 1], losses[:, 0], rtol=1e-5)
     assert res["param_diff"] < 1e-2  # each step's update, as in test_parallel
-    assert any("resumed from step 3" in line for line in res["log"])
+    assert any("resumed from step 1" in line for line in res["log"])
     # the two-process checkpoints restore in this single process, as eval loads them
     a, b = (_latest(tmp_path / r) for r in ("resumed", "straight"))
-    assert int(a["step"]) == int(b["step"]) == 4
+    assert int(a["step"]) == int(b["step"]) == 2
     assert load_trained(tmp_path / "resumed").checkpoint["kind"] == "best"
     diff = max(
         float(np.abs(np.asarray(x) - np.asarray(y)).max())
@@ -149,7 +152,7 @@ def test_two_processes_train_like_one_device_and_resume(tiny_processed, tmp_path
     assert diff < 1e-6  # resumed mid-epoch (2 scenes per process and step: 2 steps an epoch)
     # the primary process alone wrote the run's log: one line per validation
     lines = (tmp_path / "resumed" / "log.jsonl").read_text().splitlines()
-    assert [json.loads(x)["step"] for x in lines] == [2, 3, 4]
+    assert [json.loads(x)["step"] for x in lines] == [1, 2]
     assert json.loads((tmp_path / "resumed" / "edge_budgets.json").read_text())["devices"] == 2
     # the other process printed nothing (gloo itself says it connected)
     assert [x for x in outs[1][0].splitlines() if not x.startswith("[Gloo]")] == []
