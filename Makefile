@@ -98,7 +98,7 @@ sweep: $(PROC)/tiny/test/manifest.json | $(STAMP)
 # out of tests takes queued ones from the other
 TEST_WORKERS ?= 2
 test: $(STAMP)
-	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist worksteal
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist worksteal --durations=15
 
 lint: $(STAMP)
 	$(BIN)/ruff check src data_prep experiments tests
