@@ -1,9 +1,10 @@
 """Prediction with a trained model's parameters, and nothing of training: the model's
 forward pass (``predict_fn``: packed batch -> trajectories and scores, one jitted XLA
-program), fresh parameters of a configuration's structure (``init_params``), a whole
-split through the forward pass (``predict_split``), and the forecast's probabilities with
-the top mode ranked (``probabilities``). Constant velocity, the baseline every table sets
-the model against, is here too."""
+program, one per configuration in a process), fresh parameters of a configuration
+(``init_params``) or their shapes alone (``param_structure``), a whole split through the
+forward pass (``predict_split``), and the forecast's probabilities with the top mode
+ranked (``probabilities``). Constant velocity, the baseline every table sets the model
+against, is here too."""
 
 from __future__ import annotations
 
