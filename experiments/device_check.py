@@ -481,7 +481,7 @@ class Check:
                 t = time.perf_counter()
                 compiled = self.compile(trainer.train_step.lower(state, dev[0]))
                 compile_s = time.perf_counter() - t
-                trainer.train_step = trainer.train_step.using(compiled)
+                trainer.train_step = compiled
                 info[dt] = {
                     "compile s": compile_s,
                     "XLA GFLOP/step": (flops_of(compiled) or float("nan")) / 1e9,

@@ -332,40 +332,19 @@ def test_training_steps_reduce_the_loss_and_compile_once(trainer_and_data):
         losses.append(float(parts["loss"]))
     assert losses[-1] < 0.8 * losses[0], losses
     # other batches of the same shapes reuse the compiled program
-    compiled = trainer.train_step.fn._cache_size()
+    compiled = trainer.train_step._cache_size()
     for start in (1, 2, 3):
         state, _ = trainer.train_step(state, _batch(data, budgets, start))
-    assert trainer.train_step.fn._cache_size() == compiled
-    # a run of another length, seed or input of the configuration is the same program
-    # (the schedule is an input of the step); another model is another program
+    assert trainer.train_step._cache_size() == compiled
+    # a run of another seed or input of the configuration is the same program; another
+    # length (its schedule) or model is another
     from hgcrn_jax.train_step import Trainer
 
-    other = override(trainer.cfg, ["train.seed=3", "train.warmup_steps=7", "train.input=stream"])
-    again = Trainer(other, 7).train_step
-    assert again.fn is trainer.train_step.fn
-    assert not np.array_equal(again.sched, trainer.train_step.sched)
-    assert Trainer(override(other, ["model.hidden=8"]), 7).train_step.fn is not again.fn
-
-
-@pytest.mark.parametrize(
-    ("total", "warmup", "lr", "end"),
-    [(3, 2, 2e-3, 1e-5), (1000, 50, 1e-3, 0.0), (17, 500, 3e-4, 1e-5)],
-)
-def test_the_steps_schedule_is_optaxs_warmup_cosine_to_the_bit(total, warmup, lr, end):
-    """The schedule the compiled step reads at run time gives the learning rates of
-    optax's ``warmup_cosine_decay_schedule`` (warmup at most half the steps) exactly."""
-    import optax
-
-    from hgcrn_jax.train_step import learning_rate, schedule_constants
-
-    cfg = override(SMALL, [f"train.warmup_steps={warmup}", f"train.lr={lr}", f"train.lr_end={end}"])
-    ref = optax.warmup_cosine_decay_schedule(0.0, lr, min(warmup, total // 2), total, end)
-    c = jnp.asarray(schedule_constants(cfg, total))
-    steps = jnp.arange(total + 3, dtype=jnp.int32)
-    want = jax.jit(jax.vmap(ref))(steps)
-    got = jax.jit(jax.vmap(lambda n: learning_rate(n, c)))(steps)
-    np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
-    assert float(got[total]) == pytest.approx(end, abs=1e-9)
+    other = override(trainer.cfg, ["train.seed=3", "train.input=stream"])
+    assert Trainer(other, trainer.total_steps).train_step is trainer.train_step
+    assert Trainer(other, trainer.total_steps + 1).train_step is not trainer.train_step
+    wider = override(other, ["model.hidden=8"])
+    assert Trainer(wider, trainer.total_steps).train_step is not trainer.train_step
 
 
 def test_checkpoint_restore_gives_an_identical_next_step(trainer_and_data, tmp_path):

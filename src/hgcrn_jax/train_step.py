@@ -27,44 +27,22 @@ from hgcrn_jax.prediction import init_params, predict_fn
 HOST_KEYS = ("overflow", "scenes")
 
 
-def schedule_constants(cfg: Config, total_steps: int) -> np.ndarray:
-    """The learning-rate schedule of a run of ``total_steps`` as numbers the compiled step
-    reads at run time (``learning_rate``): (peak, warmup steps, decay steps, alpha,
-    1 - alpha), float32. optax's ``warmup_cosine_decay_schedule(0, lr, warmup, total,
-    lr_end)`` with warmup at most half the steps, computed alike: a run's length is not
-    a constant of its program, so runs of one configuration share one compiled step."""
-    t = cfg.train
-    warmup = max(1, min(t.warmup_steps, total_steps // 2))
-    total = max(2, total_steps)
-    alpha = 0.0 if t.lr == 0.0 else t.lr_end / t.lr
-    return np.asarray([t.lr, warmup, total - warmup, alpha, 1 - alpha], np.float32)
-
-
-def learning_rate(count, c):
-    """The learning rate at optimizer step ``count`` of the schedule ``c``
-    (``schedule_constants``): linear warmup from 0, then cosine decay to lr_end; the same
-    operations as optax's schedules, in jnp (host numbers work too)."""
-    peak, warmup, decay, alpha, keep = c[0], c[1], c[2], c[3], c[4]
-    frac = 1 - jnp.clip(count, 0, warmup) / warmup
-    warm = (0.0 - peak) * (frac**1) + peak
-    left = jnp.minimum(count - warmup, decay)
-    cosine = 0.5 * (1 + jnp.cos(jnp.pi * left / decay))
-    return jnp.where(count < warmup, warm, peak * (keep * cosine**1.0 + alpha))
-
-
-def _optimizer(t, lr) -> optax.GradientTransformation:
-    return optax.chain(
-        optax.clip_by_global_norm(t.grad_clip), optax.adamw(lr, weight_decay=t.weight_decay)
+def _optimizer(t, total_steps: int) -> tuple[optax.GradientTransformation, Any]:
+    """AdamW under gradient clipping, and its schedule: linear warmup from 0 (at most
+    half the steps), then cosine decay to ``lr_end`` at ``total_steps``."""
+    sched = optax.warmup_cosine_decay_schedule(
+        0.0, t.lr, max(1, min(t.warmup_steps, total_steps // 2)), max(2, total_steps), t.lr_end
     )
+    tx = optax.chain(
+        optax.clip_by_global_norm(t.grad_clip), optax.adamw(sched, weight_decay=t.weight_decay)
+    )
+    return tx, sched
 
 
-# train settings that reach the step only through ``schedule_constants`` (passed at run
-# time) or not at all: runs that differ in them share one compiled step
+# train settings that reach the step only through its length (``total_steps``, a key of
+# its own) or not at all: runs that differ in them share one compiled step
 _NOT_IN_STEP = (
     "epochs",
-    "lr",
-    "lr_end",
-    "warmup_steps",
     "max_steps",
     "checkpoint_every",
     "eval_max_batches",
@@ -75,34 +53,15 @@ _NOT_IN_STEP = (
 )
 
 
-@dataclass(frozen=True)
-class BoundStep:
-    """A train step with its run's schedule bound: ``(state, batch) -> (state, parts)``
-    on batches on the devices (their host counters left out). ``lower`` gives the
-    program (StableHLO, then ``compile()``); ``using`` the same step through a compiled
-    executable of it."""
-
-    fn: Any
-    sched: np.ndarray
-
-    def __call__(self, state, batch):
-        return self.fn(state, batch, self.sched)
-
-    def lower(self, state, batch):
-        return self.fn.lower(state, batch, self.sched)
-
-    def using(self, compiled) -> BoundStep:
-        return BoundStep(compiled, self.sched)
-
-
 class _Step:
-    """The jitted train step of one configuration and device count, built once per
-    process (``_step_program``): every Trainer of that configuration calls the same
-    function, so a second training in a process traces and compiles nothing."""
+    """The jitted train step of one configuration, run length and device count, built
+    once per process (``_step_program``): every Trainer of that configuration calls the
+    same function, so a second training in a process traces and compiles nothing."""
 
-    def __init__(self, cfg: Config, devices: int, parts: tuple) -> None:
+    def __init__(self, cfg: Config, total_steps: int, devices: int, parts: tuple) -> None:
         del parts  # part of the cache key only: a re-registered part is another program
         self.cfg, self.devices = cfg, devices
+        self.tx, self.schedule = _optimizer(cfg.train, total_steps)
         self.forward = forward(HGCRN(cfg.model, cfg.graph), cfg.model.dtype)
         self.loss = registry.get("loss", cfg.train.loss)
         self.local_devices = 1  # of this process, in the mesh
@@ -116,20 +75,19 @@ class _Step:
             self.sharded = NamedSharding(mesh, PartitionSpec("data"))
             self.jitted = jax.jit(
                 self._parallel_step,
-                in_shardings=(self.replicated, self.sharded, self.replicated),
+                in_shardings=(self.replicated, self.sharded),
                 out_shardings=(self.replicated, self.replicated),
                 donate_argnums=(0,),
             )
 
-    def _update(self, f, state, sched):
-        tx = _optimizer(self.cfg.train, lambda count: learning_rate(count, sched))
+    def _update(self, f, state):
         (_, parts), grads = jax.value_and_grad(f, has_aux=True)(state["params"])
-        updates, opt_state = tx.update(grads, state["opt_state"], state["params"])
+        updates, opt_state = self.tx.update(grads, state["opt_state"], state["params"])
         params = optax.apply_updates(state["params"], updates)
         parts = {**parts, "grad_norm": optax.tree.norm(grads)}
         return {"params": params, "opt_state": opt_state, "step": state["step"] + 1}, parts
 
-    def _train_step(self, state, batch, sched):
+    def _train_step(self, state, batch):
         inputs = schema.model_inputs(batch)
         t, radius = self.cfg.train, self.cfg.graph.lane_radius
 
@@ -137,9 +95,9 @@ class _Step:
             traj, scores = self.forward(p, inputs)
             return self.loss(traj, scores, batch, t, radius)
 
-        return self._update(f, state, sched)
+        return self._update(f, state)
 
-    def _parallel_step(self, state, batch, sched):
+    def _parallel_step(self, state, batch):
         """The step over (D, ...) batches: each device's pack through the model and the
         loss (vmapped: XLA partitions it over the mesh), combined into the loss of the
         global batch (``model.losses.across_devices``)."""
@@ -153,12 +111,12 @@ class _Step:
             )
             return across_devices(totals, parts, t)
 
-        return self._update(f, state, sched)
+        return self._update(f, state)
 
 
 @functools.lru_cache(maxsize=16)
-def _step_program(cfg: Config, devices: int, parts: tuple) -> _Step:
-    return _Step(cfg, devices, parts)
+def _step_program(cfg: Config, total_steps: int, devices: int, parts: tuple) -> _Step:
+    return _Step(cfg, total_steps, devices, parts)
 
 
 @dataclass
@@ -168,8 +126,8 @@ class Trainer:
     device, ``batching.pack_batch``) sharded over a ``data`` mesh axis, the state is
     replicated, and XLA inserts the gradient all-reduce; still one jitted step. In a
     multi-host job the mesh spans every process's devices and each process puts the
-    packs of its own devices (``put``). The learning-rate schedule of ``total_steps``
-    is an input of the step, not a constant of it (``schedule_constants``)."""
+    packs of its own devices (``put``). Trainers of one configuration and length share
+    one compiled step (``_step_program``)."""
 
     cfg: Config
     total_steps: int
@@ -178,24 +136,21 @@ class Trainer:
     def __post_init__(self) -> None:
         registry.check(self.cfg)  # plugins are loaded by train() or runs.load_model()
         self.model = HGCRN(self.cfg.model, self.cfg.graph)
-        self.sched = schedule_constants(self.cfg, self.total_steps)
-        self.tx = _optimizer(self.cfg.train, self.schedule)  # init: the state's structure
         same = {f: getattr(TrainConfig, f) for f in _NOT_IN_STEP}  # the defaults
         key = replace(self.cfg, train=replace(self.cfg.train, **same))
-        self._program = _step_program(key, self.devices, registry.resolved(self.cfg))
+        parts = registry.resolved(self.cfg)
+        self._program = _step_program(key, self.total_steps, self.devices, parts)
+        self.tx = self._program.tx
+        self.schedule = self._program.schedule  # step -> learning rate (the log reports it)
         self.local_devices = self._program.local_devices
         if self.devices > 1:
             self.replicated = self._program.replicated
             self.sharded = self._program.sharded
         self.forward = self._program.forward  # (params, inputs) -> out
-        # (state, batch on the devices) -> (state, loss parts), the schedule bound
-        self.train_step = BoundStep(self._program.jitted, self.sched)
+        # (state, batch on the devices, host counters left out) -> (state, loss parts)
+        self.train_step = self._program.jitted
         # forecasts and scores of a packed batch (validation); the labels never reach it
         self.predict = predict_fn(self.cfg)
-
-    def schedule(self, step):
-        """step -> learning rate (the training log reports it)."""
-        return learning_rate(step, self.sched)
 
     def init(self, batch: dict[str, np.ndarray]) -> dict[str, Any]:
         """A fresh state from one device's packed batch (replicated over the devices)."""
