@@ -30,7 +30,7 @@ def predict_fn(cfg: Config) -> Predict:
     batch reach the model: the labels never do."""
     from hgcrn_jax.model import registry  # not on import: artifacts load without the model
 
-    registry.check(cfg)  # plugins are loaded by whoever read the configuration
+    # an unknown part is refused here; plugins are loaded by whoever read the configuration
     apply = _apply_program(cfg.model, cfg.graph, registry.resolved(cfg))
 
     def predict(params, batch: dict[str, np.ndarray]):

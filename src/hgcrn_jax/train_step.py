@@ -134,11 +134,11 @@ class Trainer:
     devices: int = 1
 
     def __post_init__(self) -> None:
-        registry.check(self.cfg)  # plugins are loaded by train() or runs.load_model()
+        # an unknown part is refused here; plugins are loaded by train() or runs.load_model()
+        parts = registry.resolved(self.cfg)
         self.model = HGCRN(self.cfg.model, self.cfg.graph)
         same = {f: getattr(TrainConfig, f) for f in _NOT_IN_STEP}  # the defaults
         key = replace(self.cfg, train=replace(self.cfg.train, **same))
-        parts = registry.resolved(self.cfg)
         self._program = _step_program(key, self.total_steps, self.devices, parts)
         self.tx = self._program.tx
         self.schedule = self._program.schedule  # step -> learning rate (the log reports it)

@@ -109,16 +109,13 @@ def load_plugins(paths: Iterable[str]) -> None:
 
 def check(cfg) -> None:
     """Every named part of ``cfg`` (a Config) is registered (plugins loaded first)."""
-    from hgcrn_jax.config import PART_FIELDS
-
-    for section, fields_ in PART_FIELDS.items():
-        for f in fields_:
-            get(f, getattr(getattr(cfg, section), f))
+    resolved(cfg)
 
 
 def resolved(cfg) -> tuple:
-    """The registered objects behind every part name of ``cfg``: with the configuration,
-    the key of a compiled program (a part registered anew is another program)."""
+    """The registered objects behind every part name of ``cfg`` (ValueError for a name
+    not registered): with the configuration, the key of a compiled program (a part
+    registered anew is another program)."""
     from hgcrn_jax.config import PART_FIELDS
 
     return tuple(
