@@ -28,17 +28,24 @@ from hgcrn_jax.errors import UserError
 
 REFERENCE = "constant velocity (reference)"
 SHIPPED = "shipped standard"
+UNFOLLOWED = "model.follow=none"
 DEFAULT_RUNS = tuple(Path("runs/quality") / f"{DEFAULT_ROW}-s{s}" for s in (0, 1, 2))
 
 
-def forecasters(runs: list[Path], shipped: bool) -> list[tuple[str, object]]:
-    """(label, forecast(scenario, lane_map)) of constant velocity and each model."""
+def forecasters(
+    runs: list[Path], shipped: bool, unfollowed: bool = False
+) -> list[tuple[str, object]]:
+    """(label, forecast(scenario, lane_map)) of constant velocity and each model (and with
+    ``unfollowed`` each model again with ``model.follow=none``: the constraint's before)."""
     from hgcrn_jax.api import Forecaster
 
     out = [(REFERENCE, bh.constant_velocity_forecasts)]
-    models = ([(SHIPPED, Forecaster.pretrained())] if shipped else []) + [
-        (str(r), Forecaster.from_run(r)) for r in runs
+    named = ([(SHIPPED, Forecaster.pretrained)] if shipped else []) + [
+        (str(r), lambda follow=None, r=r: Forecaster.from_run(r, follow=follow)) for r in runs
     ]
+    models = [(label, make()) for label, make in named]
+    if unfollowed:
+        models += [(f"{label}, {UNFOLLOWED}", make(follow="none")) for label, make in named]
     for label, fc in models:
         out.append((label, lambda s, m, fc=fc: fc.forecast_scenario(s, m, all_agents=True)))
     return out
@@ -110,6 +117,12 @@ def main(argv: list[str] | None = None) -> int:
         help="runs or model folders (default: the default recipe's seeds that exist)",
     )
     ap.add_argument("--no-shipped", action="store_true", help="leave out the shipped model")
+    ap.add_argument(
+        "--without-follow",
+        action="store_true",
+        help="also measure each model with model.follow=none (no mode held behind its "
+        "leader): the constraint's before/after in one table",
+    )
     add_shared(ap, "out", Path("experiments/results/behaviour"))
     ap.add_argument("--plot-dir", type=Path, default=None, help="a figure per case and model")
     ap.add_argument("--scenes", type=Path, default=None, help="write the scenes (AV2 folders)")
@@ -128,7 +141,7 @@ def main(argv: list[str] | None = None) -> int:
 
             for c in cases:
                 av2.write_scenario_dir(c.scenario, c.lane_map, args.scenes)
-        models = forecasters(runs, not args.no_shipped)
+        models = forecasters(runs, not args.no_shipped, args.without_follow)
         rows = []
         for label, forecast in models:
             for case in cases:
@@ -150,14 +163,18 @@ def main(argv: list[str] | None = None) -> int:
         "",
         "`python -m experiments.behaviour"
         + (" --no-shipped" if args.no_shipped else "")
+        + (" --without-follow" if args.without_follow else "")
         + (" --runs " + " ".join(map(str, runs)) if runs else "")
         + "` (`make behaviour`). The scenes and checks are `hgcrn_jax.behaviour` "
         "(its docstring says how each is built): AV2 scenarios at 10 Hz, 50 steps observed "
         "and 60 forecast, a two-way road of one 3.5 m lane each way, the AV behind the "
         "focal car, a few static objects on the sidewalk. Every model is asked for every "
         "track (`Forecaster.forecast_scenario(..., all_agents=True)`); the top mode is the "
-        "most probable after the model's own ranking (`model.top_mode`). The leader's "
-        "forecast is its constant-velocity path from its history. Constant velocity (one "
+        "most probable after the model's own ranking (`model.top_mode`); each road user's "
+        "modes are held behind the car ahead in its lane as the model's `model.follow` says "
+        f"(`hgcrn_jax.model.follow`; rows marked {UNFOLLOWED}: the same model without it). "
+        "The leader case's check reads the leader's "
+        "constant-velocity path from its history, not the model's. Constant velocity (one "
         "mode, the last observed velocity held) is the reference: it passes the steady cases "
         "and the parked car and must fail the braking and "
         "leader ones.",

@@ -33,6 +33,7 @@ from hgcrn_jax.world_metrics import WORLD_COLUMNS
 MARGINAL, JOINT = quality.DEFAULT_ROW, "worlds"
 WORLDS_FILE = "eval_worlds.json"
 SPLITS = ("val", "test")
+UNFOLLOWED = "model_without_follow"  # the same run's worlds with model.follow=none
 FOCAL = ("minFDE@1", "minFDE@6")
 
 
@@ -40,16 +41,20 @@ def run_worlds(row: str, seed: int, data: Path, runs: Path) -> dict:
     """One (row, seed): its run trained if missing (``quality.run_one``), then its world
     metrics and constant velocity's on val and test, kept in the run's folder."""
     single = quality.run_one(row, seed, data, runs, log=lambda *_: None)
-    done = runs / f"{row}-s{seed}" / WORLDS_FILE
-    if done.is_file():
-        res = json.loads(done.read_text())
-    else:
-        res = {"row": row, "seed": seed}
+    follow = quality.row_config(row, seed).model.follow
+    run = runs / f"{row}-s{seed}"
+    done = run / WORLDS_FILE
+    res = json.loads(done.read_text()) if done.is_file() else {}
+    if res.get("follow", "none") != follow:  # scored before model.follow, or with another
+        res = {"row": row, "seed": seed, "follow": follow}
+        quiet = lambda _: None  # noqa: E731
         for split in SPLITS:
-            out = evaluate(
-                runs / f"{row}-s{seed}", data / split, log=lambda _: None, task="multi_world"
-            )
-            res[split] = out["worlds"]
+            res[split] = evaluate(run, data / split, log=quiet, task="multi_world", follow=follow)[
+                "worlds"
+            ]
+            if follow != "none":  # the same worlds with no mode held behind its leader
+                free = evaluate(run, data / split, log=quiet, task="multi_world", follow="none")
+                res[split][UNFOLLOWED] = free["worlds"]["model"]
         write_json_atomic(done, res)
     res["focal"] = {s: {k: single[s]["model/focal"][k] for k in FOCAL} for s in SPLITS}
     return res
@@ -83,8 +88,15 @@ def table(results: dict[str, list[dict]], split: str) -> list[str]:
     for row, label in names.items():
         rs = results.get(row, [])
         if rs:
-            cells = [_cell([r[split]["model"][c] for r in rs]) for c in WORLD_COLUMNS]
-            lines.append(f"| {label} | {len(rs)} | " + " | ".join(cells) + " |")
+            follow = rs[0].get("follow", "none")
+            kinds = [("model", f"model.follow={follow}")]
+            if follow != "none":
+                kinds.append((UNFOLLOWED, "model.follow=none"))
+            for key, what in kinds:
+                if any(key not in r[split] for r in rs):
+                    continue
+                cells = [_cell([r[split][key][c] for r in rs]) for c in WORLD_COLUMNS]
+                lines.append(f"| {label}, {what} | {len(rs)} | " + " | ".join(cells) + " |")
     scenes, actors = cv["scenes"], cv["actors"]
     return [*lines, "", f"{scenes} scenes, {actors} scored actors.", ""]
 
@@ -148,7 +160,11 @@ def report(results: dict[str, list[dict]], argv_line: str) -> str:
         "(`hgcrn_jax.world_metrics`, equal to av2 0.3.6's); the default recipe's size "
         "(the tiny preset, 8 epochs, the embedded data). The joined worlds' probabilities "
         "are the mean of the actors' mode-k probabilities before the single-agent "
-        "top-mode ranking.",
+        "top-mode ranking. `model.follow` holds each road user's modes behind the car ahead "
+        "in its lane (`hgcrn_jax.model.follow`): kinematic behind that car's "
+        "constant-acceleration path, world behind its mode of the same world; the "
+        "`model.follow=none` rows are the same runs without it. The targets read each "
+        "model as its recipe scores it (the first row of each).",
         "",
     ]
     for split in SPLITS:

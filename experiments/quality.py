@@ -76,9 +76,10 @@ STEPS: list[tuple[str, str, str] | tuple[str, str, str, str]] = [
     ),
     (
         "worlds",
-        "model.decoder=worlds train.wta=scene",
+        "model.decoder=worlds train.wta=scene model.follow=world",
         "kinematic + one score per world from a scene-level head, joint"
-        " winner-takes-all (the multi-agent track)",
+        " winner-takes-all, each mode behind its leader's mode of the same world (the"
+        " multi-agent track)",
         "kinematic",
     ),
     (
@@ -122,14 +123,21 @@ METRICS = METRIC_COLUMNS
 PAIRED = "ranked_by_probability"  # a row's runs scored again with model.top_mode=probability
 # a row's runs scored again with the top mode's risk weighed by the probabilities (T_top = T)
 PLAIN_RISK = "top_mode_risk_by_probabilities"
+# a row's runs scored again with no mode held behind its leader (model.follow=none)
+UNFOLLOWED = "without_follow"
 TRUST = ("offroad_endpoints", "backwards_modes")
+
+
+def row_config(name: str, seed: int):
+    """The configuration of one (row, seed)."""
+    base, extra, _ = ROWS[name]
+    return override(preset(base), [*extra, f"train.seed={seed}"])
 
 
 def run_one(name: str, seed: int, data: Path, runs: Path, log, real: Path | None = None) -> dict:
     """Train (or resume) one (row, seed) and evaluate it on val and test (and on the raw
     scenes of ``real``); a finished run is only re-scored where something is missing."""
-    base, extra, _ = ROWS[name]
-    cfg = override(preset(base), [*extra, f"train.seed={seed}"])
+    cfg = row_config(name, seed)
     run = runs / f"{name}-s{seed}"
     done = run / "eval_quality.json"
     res = json.loads(done.read_text()) if done.is_file() else None
@@ -142,30 +150,41 @@ def run_one(name: str, seed: int, data: Path, runs: Path, log, real: Path | None
         # top-mode temperature was fitted as training fits it now: refit them
         cal = json.loads((run / CALIBRATION_FILE).read_text())
         stale = "checkpoint_step" not in cal or cal.get("top_mode_fitted_on") != TOP_MODE_FITTED_ON
+        # or calibrated and scored before the followers' constraint, or with another one
+        stale = stale or res.get("follow", "none") != cfg.model.follow
         if stale:
-            recalibrate(run, data)
+            recalibrate(run, data, follow=cfg.model.follow)
     quiet = lambda _: None  # noqa: E731
+    follow = cfg.model.follow  # the row's (a run's config.json from before it has none)
     if stale:
         for split in ("val", "test"):
-            res[split] = evaluate(run, data / split, log=quiet)["metrics"]
+            res[split] = evaluate(run, data / split, log=quiet, follow=follow)["metrics"]
     if real is not None and (stale or "real" not in res):
-        res["real"] = evaluate(run, real, log=quiet)["metrics"]
+        res["real"] = evaluate(run, real, log=quiet, follow=follow)["metrics"]
         stale = True
     where = {"val": data / "val", "test": data / "test", **({"real": real} if real else {})}
     if cfg.model.top_mode != "probability" and (stale or PAIRED not in res):
         # the same network with the paper's ranking: a paired before/after of the top mode
         res[PAIRED] = {
-            k: evaluate(run, v, log=quiet, top_mode="probability")["metrics"]
+            k: evaluate(run, v, log=quiet, top_mode="probability", follow=follow)["metrics"]
             for k, v in where.items()
         }
         stale = True
     if cfg.model.top_mode != "probability" and (stale or PLAIN_RISK not in res):
         # the same ranking with its risk weighed by the probabilities: T_top's before/after
         res[PLAIN_RISK] = {
-            k: evaluate(run, v, log=quiet, plain_risk=True)["metrics"] for k, v in where.items()
+            k: evaluate(run, v, log=quiet, plain_risk=True, follow=follow)["metrics"]
+            for k, v in where.items()
+        }
+        stale = True
+    if cfg.model.follow != "none" and (stale or UNFOLLOWED not in res):
+        # the same forecasts with no mode held behind its leader: model.follow's before/after
+        res[UNFOLLOWED] = {
+            k: evaluate(run, v, log=quiet, follow="none")["metrics"] for k, v in where.items()
         }
         stale = True
     if stale:
+        res["follow"] = cfg.model.follow
         res["top_mode_temperature"] = load_calibration(run)[1]  # None: T_top = T
         write_json_atomic(done, res)
     return res
@@ -199,6 +218,10 @@ def table(results: dict[str, list[dict]], split: str) -> str:
         if before:
             what = "the same runs, the top mode's risk weighed by the probabilities (T_top = T)"
             entries.append((f"{name}, T_top = T", what, before))
+        free = [r[UNFOLLOWED][split] for r in rs if split in r.get(UNFOLLOWED, {})]
+        if free:
+            what = "the same runs, no mode held behind its leader (model.follow=none)"
+            entries.append((f"{name}, follow=none", what, free))
     for name, what, rs in entries:
         if not rs:
             continue
@@ -282,6 +305,9 @@ def main(argv: list[str] | None = None) -> int:
     fitted = [
         n for n, rs in results.items() if rs and all(r.get("top_mode_temperature") for r in rs)
     ]
+    followed = [
+        n for n, rs in results.items() if rs and all(r.get("follow", "none") != "none" for r in rs)
+    ]
     md = [
         "# Forecast quality, recipe by recipe",
         "",
@@ -304,7 +330,11 @@ def main(argv: list[str] | None = None) -> int:
         + " weigh the top mode's risk by softmax(scores / T_top), T_top fitted on all of "
         "val (`calibration.fit_top_mode_temperature`; their `T_top = T` row: the same runs "
         "weighing it by the probabilities); the other rows were scored before T_top was "
-        "fitted (T_top = T).",
+        "fitted (T_top = T). "
+        + (", ".join(followed) or "No row")
+        + " hold each road user's modes behind the car ahead in its lane (`model.follow`, "
+        "`hgcrn_jax.model.follow`; their `follow=none` row: the same runs without it); the "
+        "other rows were scored before that constraint existed (as `model.follow=none`).",
         "",
     ]
     everyone = [r for rs in results.values() for r in rs]

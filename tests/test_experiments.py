@@ -679,7 +679,10 @@ def test_the_quality_table_resumes_keeping_what_it_measured(tmp_path, monkeypatc
     def result(name, seed):
         m = {c: 1.0 + seed for c in (*METRIC_COLUMNS, *quality.TRUST)}
         split = {"model/focal": m, "constant_velocity/focal": {c: 2.0 for c in m}}
-        return {"row": name, "seed": seed, "val": split, "test": split}
+        res = {"row": name, "seed": seed, "val": split, "test": split}
+        if name == "road":  # scored with model.follow, and paired without it
+            res.update({"follow": "kinematic", quality.UNFOLLOWED: {"val": split, "test": split}})
+        return res
 
     trained = []
 
@@ -698,6 +701,8 @@ def test_the_quality_table_resumes_keeping_what_it_measured(tmp_path, monkeypatc
     assert [r["seed"] for r in res["anchored"]] == [0, 1, 2] and res["paper_baseline"] == []
     md = out.with_suffix(".md").read_text()
     assert "--seeds 0 1 2`" in md and md.count("| anchored | ") == 2  # val and test
+    assert md.count("| road, follow=none | ") == 2 and "anchored, follow=none" not in md
+    assert "road hold each road user's modes behind the car ahead" in md
     assert quality.main([*argv, "--seeds", "5", "--table-only"]) == 0  # nothing trained
     assert len(trained) == 6 and out.with_suffix(".md").read_text() == md
 
@@ -720,11 +725,11 @@ def test_the_multi_world_table_checks_the_tracks_targets(tmp_path, monkeypatch):
 
     evaluated = []
 
-    def fake_evaluate(run, data, log, task):
-        evaluated.append((run.name, data.name))
+    def fake_evaluate(run, data, log, task, follow):
+        evaluated.append((run.name, data.name, follow))
         joint = run.name.startswith(mw.JOINT)
         seed = int(run.name.rsplit("-s", 1)[1])
-        model = worlds((1.0 if joint else 2.0) + 0.01 * seed)
+        model = worlds((1.0 if joint else 2.0) + 0.01 * seed + (0.5 if follow == "none" else 0))
         model["actorCR@6"] = 0.02 if joint else 0.05
         return {"worlds": {"model": model, "constant_velocity": worlds(3.0)}}
 
@@ -733,11 +738,15 @@ def test_the_multi_world_table_checks_the_tracks_targets(tmp_path, monkeypatch):
     out = tmp_path / "multi_world"
     argv = ["--seeds", "0", "1", "--runs", str(tmp_path / "runs"), "--out", str(out)]
     assert mw.main(argv) == 0
-    assert len(evaluated) == 2 * 2 * 2  # rows x seeds x splits
+    # rows x seeds x splits, each with its row's model.follow and without it
+    assert len(evaluated) == 2 * 2 * 2 * 2
+    assert {f for r, _, f in evaluated if r.startswith(mw.JOINT)} == {"world", "none"}
+    assert {f for r, _, f in evaluated if r.startswith(mw.MARGINAL)} == {"kinematic", "none"}
     md = out.with_suffix(".md").read_text()
     assert "| constant velocity (one world) | - | 3.000" in md
-    assert "| joint decoder (worlds) | 2 | 1.005 ± 0.007" in md
-    assert "| modes joined by index (default recipe) | 2 | 2.005 ± 0.007" in md
+    assert "| joint decoder (worlds), model.follow=world | 2 | 1.005 ± 0.007" in md
+    assert "| joint decoder (worlds), model.follow=none | 2 | 1.505 ± 0.007" in md
+    assert "| modes joined by index (default recipe), model.follow=kinematic | 2 | 2.005" in md
     assert "| joint < joined on avgMinFDE@6, outside the seed spread | yes |" in md
     assert "| joint actorCR@6 <= half the joined | yes |" in md  # 0.02 vs 0.05
     assert "| focal minFDE@1 within the seed spread of the marginal model's | yes |" in md
@@ -752,5 +761,5 @@ def test_the_multi_world_table_checks_the_tracks_targets(tmp_path, monkeypatch):
         )
     )
     assert not checks["joint < joined on avgMinFDE@6, outside the seed spread"]
-    assert mw.main(argv) == 0 and len(evaluated) == 8  # kept in each run's folder
+    assert mw.main(argv) == 0 and len(evaluated) == 16  # kept in each run's folder
     assert out.with_suffix(".md").read_text() == md

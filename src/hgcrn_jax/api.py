@@ -45,22 +45,26 @@ class Forecaster:
 
     @staticmethod
     def from_run(
-        run: str | Path, trust_plugins: bool = False, plugins: Sequence[str] = ()
+        run: str | Path,
+        trust_plugins: bool = False,
+        plugins: Sequence[str] = (),
+        follow: str | None = None,
     ) -> Forecaster:
         """A trained run or model folder. A folder whose model has parts of its own
         (plugins) is refused (UntrustedCodeError) unless ``trust_plugins`` lets its
         copies of the plugin files run; ``plugins`` are files or modules of yours to
-        import first (a module the folder names is imported only from here)."""
+        import first (a module the folder names is imported only from here).
+        ``follow`` overrides its ``model.follow``."""
         from hgcrn_jax.runs import load_model  # the model's code: not for artifacts
 
-        return Forecaster(load_model(Path(run), trust_plugins, plugins))
+        return Forecaster(load_model(Path(run), trust_plugins, plugins, follow))
 
     @staticmethod
-    def pretrained(name: str = "standard") -> Forecaster:
+    def pretrained(name: str = "standard", follow: str | None = None) -> Forecaster:
         """A model that ships with the package (``hgcrn_jax.pretrained``): no training."""
         from hgcrn_jax import pretrained
 
-        return Forecaster.from_run(pretrained.path(name))
+        return Forecaster.from_run(pretrained.path(name), follow=follow)
 
     def predict_arrays(
         self, arrays: dict[str, np.ndarray], source: str = "<arrays>", top_mode: str | None = None

@@ -133,12 +133,17 @@ def calibrate(
 
 
 def recalibrate(
-    run: Path, data_root: Path, trust_plugins: bool = False, plugins: tuple[str, ...] = ()
+    run: Path,
+    data_root: Path,
+    trust_plugins: bool = False,
+    plugins: tuple[str, ...] = (),
+    follow: str | None = None,
 ) -> dict[str, Any]:
     """Refit a finished run's temperatures for the checkpoint it loads for inference (its
     best), as training now does; for runs calibrated before that was so, or before the
-    top-mode temperature was fitted. A model folder (``package.py``) is refitted too."""
-    model = load_model(run, trust_plugins, plugins)
+    top-mode temperature was fitted, or before ``model.follow`` (``follow`` overrides the
+    run's). A model folder (``package.py``) is refitted too."""
+    model = load_model(run, trust_plugins, plugins, follow)
     val = load_split(data_root / "val", model.cfg.graph, model.cfg.graph_hash())
     step = model.checkpoint["step"]
     packaged = step is None  # a model folder: the step its calibration already names

@@ -102,6 +102,7 @@ class GraphConfig:
 CHOICES: dict[str, tuple[str, ...]] = {
     "model.norm": ("nodes", "all", "none"),
     "model.top_mode": ("expected_error", "probability"),
+    "model.follow": ("kinematic", "world", "none"),
     "model.dtype": ("float32", "bfloat16"),
     "train.score_loss": ("max_margin", "cross_entropy"),
     "train.loss_agents": ("dynamic", "all"),
@@ -261,6 +262,10 @@ class ModelConfig:
             forecast's own probabilities (a minimum-Bayes-risk choice), or probability,
             the most probable (the paper's). An inference-time choice
             (``prediction.rank_top_mode``): training is the same for both.
+        follow: what holds each road user's modes behind the car ahead of it in its lane
+            (``model.follow``): kinematic (that car's constant-acceleration path), world
+            (its own mode k, for the multi-agent track's worlds) or none. Applied to the
+            forecast after the decoder, at prediction time: training is the same for all.
         dtype: compute dtype of the encoder (``model.precision``): bfloat16 runs its
             matmuls and activations in bf16; parameters, optimizer state, decoder and
             loss stay float32.
@@ -283,6 +288,7 @@ class ModelConfig:
     local_motion: bool = True
     remat: bool = False
     top_mode: str = "expected_error"
+    follow: str = "kinematic"
     dtype: str = "float32"
 
     def __post_init__(self) -> None:

@@ -96,6 +96,14 @@ def parser() -> argparse.ArgumentParser:
         "expected_error (least expected endpoint error) or probability (the most probable)",
     )
     ap.add_argument(
+        "--follow",
+        choices=CHOICES["model.follow"],
+        default=None,
+        help="what holds each car's modes behind the car ahead in its lane, overriding the "
+        "run's model.follow: kinematic (that car's constant-acceleration path), world (its "
+        "mode of the same world) or none",
+    )
+    ap.add_argument(
         "--task",
         choices=TASKS,
         default="single",
@@ -220,6 +228,7 @@ def main(argv: list[str] | None = None) -> int:
             trust_plugins=args.trust_plugins,
             plugins=tuple(args.plugins),
             task=args.task,
+            follow=args.follow,
         )
         write_json_atomic(out, res)
     except UserError as err:

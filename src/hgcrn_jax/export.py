@@ -61,15 +61,14 @@ def export(
     """Write the artifact of ``run``'s best checkpoint (or model folder) to ``out``;
     returns its artifact.json. The run's plugins run only with ``trust_plugins``
     (``runs.load_run_plugins``); the artifact itself runs no code of the run's."""
-    from hgcrn_jax.model.hgcrn import HGCRN
-    from hgcrn_jax.model.precision import forward
+    from hgcrn_jax.prediction import model_program
     from hgcrn_jax.runs import load_model
 
     if not Path(run).is_dir():
         raise MissingFileError(run, "run directory does not exist")
     check_output_file(out)
     m = load_model(Path(run), trust_plugins, plugins)
-    apply = forward(HGCRN(m.cfg.model, m.cfg.graph), m.cfg.model.dtype)
+    apply = model_program(m.cfg.model, m.cfg.graph)
     flat = flatten(m.params)
     treedef = jax.tree.structure(m.params)
     names = list(flat)  # the order of jax.tree leaves, which flatten walks

@@ -1,6 +1,7 @@
 """Prediction with a trained model's parameters, and nothing of training: the model's
-forward pass (``predict_fn``: packed batch -> trajectories and scores, one jitted XLA
-program, one per configuration in a process), fresh parameters of a configuration
+forward pass (``predict_fn``: packed batch -> trajectories and scores, the network and
+the followers' constraint (``model.follow``) in one jitted XLA program, one per
+configuration in a process), fresh parameters of a configuration
 (``init_params``) or their shapes alone (``param_structure``), a whole split through the
 forward pass (``predict_split``), and the forecast's probabilities with the top mode
 ranked (``probabilities``). Constant velocity, the baseline every table sets the model
@@ -45,11 +46,28 @@ def _apply_program(model_cfg, graph_cfg, parts: tuple):
     that configuration (runs, ensemble members, validation) calls the same function, so
     it is traced and compiled once per input shape. ``parts`` (``registry.resolved``)
     keys it too."""
+    del parts
+    return jax.jit(model_program(model_cfg, graph_cfg))
+
+
+def model_program(model_cfg, graph_cfg) -> Predict:
+    """The forward pass as a plain function ``(params, model inputs) -> (trajectories,
+    scores)``: the network in its compute dtype, then each follower's modes held behind
+    its leader (``model.follow``). What ``predict_fn`` jits and ``export`` exports."""
+    from hgcrn_jax.model.follow import follow
     from hgcrn_jax.model.hgcrn import HGCRN
     from hgcrn_jax.model.precision import forward
 
-    del parts
-    return jax.jit(forward(HGCRN(model_cfg, graph_cfg), model_cfg.dtype))
+    apply = forward(HGCRN(model_cfg, graph_cfg), model_cfg.dtype)
+    how = model_cfg.follow
+    if how == "none":
+        return apply
+
+    def run(params, inputs):
+        traj, scores = apply(params, inputs)
+        return follow(traj, inputs, how), scores
+
+    return run
 
 
 @functools.lru_cache(maxsize=16)

@@ -32,7 +32,7 @@ import numpy as np
 
 from hgcrn_jax.batching import EdgeBudgets
 from hgcrn_jax.checkpoints import checkpoint_managers, close, restore_newest, stored_structure
-from hgcrn_jax.config import Config
+from hgcrn_jax.config import Config, override
 from hgcrn_jax.errors import (
     CorruptFileError,
     MissingFileError,
@@ -316,15 +316,21 @@ def load_calibration(run: Path) -> tuple[float, float | None]:
 
 
 def load_model(
-    run: str | Path, trust_plugins: bool = False, plugins: Sequence[str] = ()
+    run: str | Path,
+    trust_plugins: bool = False,
+    plugins: Sequence[str] = (),
+    follow: str | None = None,
 ) -> TrainedModel:
     """The run's best checkpoint (its latest where none was saved), or a model folder's
     parameters, ready to predict. The folder's plugins are imported only with
-    ``trust_plugins``; ``plugins`` are the user's own (``runs.load_run_plugins``)."""
+    ``trust_plugins``; ``plugins`` are the user's own (``runs.load_run_plugins``).
+    ``follow`` overrides the run's ``model.follow`` (a prediction-time choice)."""
     run = Path(run)
     if not run.is_dir():
         raise MissingFileError(run, "run directory does not exist")
     cfg, budgets = load_run_config(run)
+    if follow is not None and follow != cfg.model.follow:
+        cfg = override(cfg, [f"model.follow={follow}"])
     load_run_plugins(run, cfg, trust_plugins, plugins)
     try:
         registry.check(cfg)

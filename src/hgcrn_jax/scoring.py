@@ -198,6 +198,7 @@ def evaluate(
     trust_plugins: bool = False,
     plugins: Sequence[str] = (),
     task: str = "single",
+    follow: str | None = None,
 ) -> dict:
     """Score a run (or, with ``ensemble``, the self-ensemble of several runs) on a split;
     optionally write a submission and figures. ``task``: ``single`` (the single-agent
@@ -205,10 +206,11 @@ def evaluate(
     ``_worlds`` makes and of constant velocity's one world are added as ``worlds``, and
     the submission holds the worlds of each scene's scored tracks). Outputs are checked
     for writability before any prediction is made. ``top_mode`` overrides the run's
-    ``model.top_mode``; ``plain_risk`` weighs its risk by the probabilities (T_top = T),
-    as runs calibrated before the top-mode temperature was fitted do. ``trust_plugins``
-    and ``plugins``: ``load_model``. Long: its signature and the result record it fills
-    are the command line's; the work is in the helpers below."""
+    ``model.top_mode`` and ``follow`` its ``model.follow``; ``plain_risk`` weighs the
+    top mode's risk by the probabilities (T_top = T), as runs calibrated before the
+    top-mode temperature was fitted do. ``trust_plugins`` and ``plugins``:
+    ``load_model``. Long: its signature and the result record it fills are the command
+    line's; the work is in the helpers below."""
     if task not in TASKS:
         raise InputError("--task", f"{task!r} is not one of {list(TASKS)}")
     if submission is not None:
@@ -218,7 +220,7 @@ def evaluate(
     if plot_dir is not None:
         ensure_dir(plot_dir)
     runs = members(ensemble) if ensemble else [run]
-    models = [load_model(r, trust_plugins, plugins) for r in runs]
+    models = [load_model(r, trust_plugins, plugins, follow) for r in runs]
     for r, m in zip(runs, models):
         log(f"loaded {m.describe()} of {r}")
     cache: dict[str, tuple] = {}
@@ -259,6 +261,7 @@ def evaluate(
         "softmax_temperature": single.temperature if single else None,
         "top_mode_temperature": None if not single or plain_risk else single.top_mode_temperature,
         "top_mode": top_mode,
+        "follow": cfg.model.follow,
         "truncation": cut,
         "metrics": score(data, traj, probs, cfg.graph.lane_radius),
     }

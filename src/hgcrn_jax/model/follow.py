@@ -1,0 +1,131 @@
+"""Followers stay behind their leaders (``model.follow``): a constraint on the forecast,
+with no parameters, applied after the decoder at prediction time.
+
+A decoder rates each agent's modes from learnt features, and nothing in it forbids a
+mode that drives through the car ahead: winner-takes-all trains one mode per agent, and
+a cruising mode learnt from free roads runs into a slower leader. The constraint is the
+car-following rule every driver obeys. Each road user's leader is the nearest road user
+ahead of it in its lane now (centre within ``ALIGN_LATERAL`` of the follower's heading
+line, heading within ``ALIGN_ANGLE_DEG``). Wherever a mode of the follower is in the
+leader's lane (within ``LANE_HALF_WIDTH`` of the leader's path) it is held at least
+``FOLLOW_GAP`` behind the leader along the leader's heading, and never behind the
+follower's own current position. ``follow`` says what the leader does:
+
+- ``kinematic``: its constant-acceleration path (``decoder.kinematic_path``: the
+  acceleration of its last second, held at rest once it stops), the same for every mode;
+  it does not depend on the leader's learnt forecast;
+- ``world``: its own mode k, for mode k of the follower (the multi-agent track, where
+  world k is mode k of every agent), in ``WORLD_PASSES`` passes so that a chain of
+  followers settles;
+- ``none``: the decoder's forecast as it is.
+
+A clamped point moves back along the leader's heading only, so a mode that leaves the
+lane (an overtake) keeps its points outside it. The probabilities are the decoder's.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+
+from hgcrn_jax.model.decoder import current_state, kinematic_path, longitudinal_accel
+from hgcrn_jax.model.graph_batch import COORD_SCALE
+from hgcrn_jax.scenario import ROAD_USERS, STEP_S
+
+FOLLOWS = ("kinematic", "world", "none")
+FOLLOW_GAP = 6.0  # m centre to centre: a car length (4.6 m) and a 1.4 m margin
+LANE_HALF_WIDTH = 1.75  # m: half a 3.5 m lane, either side of the leader's path
+ALIGN_LATERAL = 1.0  # m: a leader's centre at most this far from its follower's heading line
+ALIGN_ANGLE_DEG = 30.0  # a leader heads within this of its follower
+WORLD_PASSES = 3
+
+
+def _cross(a: jax.Array, b: jax.Array) -> jax.Array:
+    return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+
+
+def find_leaders(pos: jax.Array, head: jax.Array, ok: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Each agent's leader: pos, head (B, A, 2) scenario frame (head unit), ok (B, A) the
+    road users observed now -> (the slot of its leader (B, A), whether it has one (B, A)).
+    The leader is the nearest agent ahead whose centre lies within ``ALIGN_LATERAL`` of
+    the agent's heading line and which heads within ``ALIGN_ANGLE_DEG`` of it."""
+    rel = pos[:, None, :, :] - pos[:, :, None, :]  # (B, i, j, 2): j relative to i
+    hi = head[:, :, None, :]
+    ahead = jnp.sum(rel * hi, -1)  # (B, i, j)
+    lateral = jnp.abs(_cross(hi, rel))
+    aligned = jnp.sum(hi * head[:, None, :, :], -1) >= math.cos(math.radians(ALIGN_ANGLE_DEG))
+    A = pos.shape[1]
+    other = ~jnp.eye(A, dtype=bool)[None]
+    cand = ok[:, :, None] & ok[:, None, :] & other & aligned & (ahead > 0)
+    cand = cand & (lateral <= ALIGN_LATERAL)
+    dist = jnp.where(cand, ahead, jnp.inf)
+    return jnp.argmin(dist, -1), jnp.any(cand, -1)
+
+
+def kinematic_paths(batch: dict[str, jax.Array], num_future: int) -> jax.Array:
+    """(B, A, F, 2) metres, scenario frame: each agent's constant-acceleration path from
+    its current state, as the kinematic decoder's prior (``decoder.kinematic_path``)."""
+    state = jnp.asarray(batch["agent_state"][:, -1], jnp.float32)  # (B, A, 6)
+    B, P, A = batch["agent_valid"].shape
+    disp = jnp.asarray(batch["agent_disp"], jnp.float32)  # (B, P, A, TAU, 2)
+    dval = jnp.asarray(batch["agent_disp_valid"], jnp.float32)[..., None]
+    disp = jnp.concatenate([disp, dval], -1).reshape(B, P, A, -1)
+    disp = jnp.swapaxes(disp, 0, 1).reshape(P, B * A, -1)  # (P, N, TAU * 3)
+    flat = state.reshape(B * A, 6).at[:, :2].multiply(COORD_SCALE)
+    pos, head, vel = current_state(flat)
+    c, s = head[:, :1], head[:, 1:]
+    v_loc = jnp.concatenate([c * vel[:, :1] + s * vel[:, 1:], -s * vel[:, :1] + c * vel[:, 1:]], -1)
+    t = STEP_S * jnp.arange(1, num_future + 1, dtype=jnp.float32)
+    path = kinematic_path(v_loc, longitudinal_accel(disp, head), t)  # (N, F, 2) agent frame
+    x, y = path[..., 0], path[..., 1]
+    scene = jnp.stack([c * x - s * y, s * x + c * y], -1) + pos[:, None]
+    return scene.reshape(B, A, num_future, 2)
+
+
+def clamp_behind(
+    traj: jax.Array, start: jax.Array, lead_path: jax.Array, lead_head: jax.Array
+) -> jax.Array:
+    """traj (..., K, F, 2) a follower's modes, start (..., 2) where it is now, lead_path
+    (..., K or 1, F, 2) where its leader is at each step and lead_head (..., 2) the
+    leader's unit heading -> traj with every point in the leader's lane held at least
+    ``FOLLOW_GAP`` behind it along lead_head, and not behind ``start``."""
+    h = lead_head[..., None, None, :]  # (..., 1, 1, 2)
+    rel = traj - lead_path
+    s = jnp.sum(rel * h, -1)  # (..., K, F) ahead of the leader (< 0: behind)
+    in_lane = jnp.abs(_cross(h, rel)) <= LANE_HALF_WIDTH
+    standing = jnp.sum((start[..., None, None, :] - lead_path) * h, -1)
+    limit = jnp.maximum(-FOLLOW_GAP, standing)
+    excess = jnp.where(in_lane, jnp.maximum(s - limit, 0.0), 0.0)
+    return traj - excess[..., None] * h
+
+
+def follow(traj: jax.Array, batch: dict[str, jax.Array], how: str) -> jax.Array:
+    """The forecast (B, A, K, F, 2) of a packed batch's agent slots, each road user's
+    modes held behind its leader (``how``: one of ``FOLLOWS``)."""
+    if how == "none":
+        return traj
+    if how not in FOLLOWS:
+        raise ValueError(f"model.follow={how!r}: one of {', '.join(FOLLOWS)}")
+    state = jnp.asarray(batch["agent_state"][:, -1], jnp.float32)  # (B, A, 6)
+    pos = state[..., :2]
+    hn = jnp.linalg.norm(state[..., 4:6], axis=-1, keepdims=True)
+    head = state[..., 4:6] / jnp.maximum(hn, 1e-6)
+    road = jnp.isin(batch["agent_type"], jnp.asarray(ROAD_USERS))
+    seen = jnp.asarray(batch["agent_valid"][:, -1]) & jnp.asarray(batch["agent_mask"])
+    ok = seen & road & (hn[..., 0] > 1e-6)
+    lead, has = find_leaders(pos, head, ok)  # (B, A)
+
+    def of_leader(x: jax.Array) -> jax.Array:  # (B, A, ...) -> the leader's (B, A, ...)
+        idx = lead.reshape(lead.shape + (1,) * (x.ndim - 2))
+        return jnp.take_along_axis(x, idx, axis=1)
+
+    lead_head = of_leader(head)
+    keep = has[..., None, None, None]
+    if how == "kinematic":
+        path = of_leader(kinematic_paths(batch, traj.shape[-2]))[:, :, None]  # (B, A, 1, F, 2)
+        return jnp.where(keep, clamp_behind(traj, pos, path, lead_head), traj)
+    for _ in range(WORLD_PASSES):  # world k: behind the leader's own mode k
+        traj = jnp.where(keep, clamp_behind(traj, pos, of_leader(traj), lead_head), traj)
+    return traj
