@@ -159,6 +159,8 @@ def run_one(name: str, seed: int, data: Path, runs: Path, log, real: Path | None
     if stale:
         for split in ("val", "test"):
             res[split] = evaluate(run, data / split, log=quiet, follow=follow)["metrics"]
+    if stale and real is None:  # scored as it was before: not this run's any more
+        res.pop("real", None)
     if real is not None and (stale or "real" not in res):
         res["real"] = evaluate(run, real, log=quiet, follow=follow)["metrics"]
         stale = True
