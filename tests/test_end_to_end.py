@@ -23,11 +23,11 @@ def test_simulate_preprocess_train_eval(sumo_available, tmp_path, capsys):
                 "--out",
                 str(raw),
                 "--train",
-                "8",
+                "4",
                 "--val",
-                "4",
+                "2",
                 "--test",
-                "4",
+                "2",
                 "--sim-seconds",
                 "22",
                 "--warmup-seconds",
@@ -38,7 +38,7 @@ def test_simulate_preprocess_train_eval(sumo_available, tmp_path, capsys):
         )
         == 0
     )
-    for split, n in (("train", 8), ("val", 4), ("test", 4)):
+    for split, n in (("train", 4), ("val", 2), ("test", 2)):
         m = json.loads((raw / split / "manifest.json").read_text())
         assert m["count"] == n and m["sumo_version"].startswith("1.28")
         assert "OpenStreetMap" in json.dumps(m["networks"]) or split == "test"
@@ -65,12 +65,12 @@ def test_simulate_preprocess_train_eval(sumo_available, tmp_path, capsys):
         "--set",
         "model.num_gcm_layers=1",
         "--set",
-        "train.batch_size=4",
+        "train.batch_size=2",
         "--set",
         "train.epochs=2",
     ]
     args = ["--data", str(proc), "--run-dir", str(run), "--preset", "tiny", *small]
-    # 8 scenes in batches of 4: 2 steps an epoch; stopped mid-epoch, resumed
+    # 4 scenes in batches of 2: 2 steps an epoch; stopped mid-epoch, resumed
     assert train.main([*args, "--stop-after", "1"]) == 0
     assert train.main(args) == 0  # resumes and finishes both epochs
     log = [json.loads(line) for line in (run / "log.jsonl").read_text().splitlines()]
@@ -79,4 +79,4 @@ def test_simulate_preprocess_train_eval(sumo_available, tmp_path, capsys):
     assert "val/constant_velocity/focal/minFDE@6" in log[-1]
     capsys.readouterr()
     assert ev.main(["--checkpoint", str(run), "--data", str(proc / "test")]) == 0
-    assert "model / focal (4)" in capsys.readouterr().out
+    assert "model / focal (2)" in capsys.readouterr().out

@@ -48,22 +48,32 @@ assert jax.process_count() == 2 and jax.device_count() == 2 and jax.local_device
 from hgcrn_jax.config import override
 from hgcrn_jax.configs import preset
 from hgcrn_jax.batching import full_budgets, pack, take
+from hgcrn_jax.runs import read_budgets
 from hgcrn_jax.shards import load_split
 from hgcrn_jax.train_step import Trainer
 from hgcrn_jax.training import train
 
 cfg = override(preset("tiny"), ["model.hidden=16", "model.num_gcm_layers=1",
                                 "train.batch_size=4", "train.warmup_steps=2"])
+run_cfg = override(cfg, ["train.epochs=3", "train.max_steps=2", "train.checkpoint_every=2",
+                         "train.input=stream"])
+log = []
+# first a run stopped after its first step (mid-epoch), then the equivalence on that run's
+# budgets and length: its two-device step is the program train() compiled (the test's
+# time, not its subject)
+assert train(run_cfg, data, runs / "resumed", log=log.append, stop_after=1)["step"] == 1
 rows = load_split(data / "train", cfg.graph, cfg.graph_hash())
-one, two = full_budgets(rows, 4), replace(full_budgets(rows, 2), devices=2)
-t2 = Trainer(cfg, 100, 2)
-t1 = Trainer(cfg, 100, 1) if me == 0 else None  # the one-device reference: process 0's
+one, two = full_budgets(rows, 4), read_budgets(runs / "resumed")
+assert two.devices == 2 and two.batch_size == 2
+t2 = Trainer(run_cfg, 2, 2)
+t1 = Trainer(run_cfg, 2, 1) if me == 0 else None  # the one-device reference: process 0's
 s2 = t2.init(pack(take(rows, np.arange(2)), two))
 host = jax.tree.map(np.asarray, distributed.local_copy(s2))
 losses, diffs = [], []
 for i in range(2):  # global batch i: scenes 4i..4i+3 (mod the split); this process packs two
     scenes = np.arange(4 * i, 4 * i + 4) % len(rows["agent_mask"])
     mine = pack(take(rows, scenes[2 * me : 2 * me + 2]), two)
+    assert not np.asarray(mine["overflow"]).any()  # the fitted budgets hold both scenes
     s2, p2 = t2.step(t2.place(host), t2.put(mine))
     if me == 0:
         b1 = pack(take(rows, scenes), one)
@@ -77,10 +87,6 @@ for i in range(2):  # global batch i: scenes 4i..4i+3 (mod the split); this proc
         losses.append([float(p1["loss"]), float(distributed.local_copy(p2["loss"]))])
     host = jax.tree.map(np.asarray, distributed.local_copy(s2))
 
-run_cfg = override(cfg, ["train.epochs=3", "train.max_steps=2", "train.checkpoint_every=2",
-                         "train.input=stream"])
-log = []
-assert train(run_cfg, data, runs / "resumed", log=log.append, stop_after=1)["step"] == 1
 train(run_cfg, data, runs / "resumed", log=log.append)
 train(run_cfg, data, runs / "straight", log=lambda *_: None)
 if me == 0:
