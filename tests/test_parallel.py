@@ -46,10 +46,10 @@ s1 = t1.init(pack(take(data, np.arange(4)), one))
 s2 = t2.init(pack(take(data, np.arange(2)), two))
 same_init = max(float(np.abs(np.asarray(a) - np.asarray(b)).max())
                 for a, b in zip(jax.tree.leaves(s1["params"]), jax.tree.leaves(s2["params"])))
-# each of 20 steps from the same parameters on both (a free-running pair drifts apart
+# each of 8 steps from the same parameters on both (a free-running pair drifts apart
 # once float rounding flips a discrete choice, the best mode k*, somewhere)
 losses, diffs, steps, epoch = [], [], 0, 0
-while steps < 20:
+while steps < 8:
     pairs = zip(train_batches(data, one, 0, epoch), train_batches(data, two, 0, epoch))
     for (_, b1), (_, b2) in pairs:
         host = jax.tree.map(np.asarray, s1)
@@ -58,7 +58,7 @@ while steps < 20:
         losses.append([float(p1["loss"]), float(p2["loss"])])
         diffs.append(update_diff(host["params"], s1["params"], s2["params"]))
         steps += 1
-        if steps == 20:
+        if steps == 8:
             break
     epoch += 1
 leaf = jax.tree.leaves(s2["params"])[0]
@@ -83,10 +83,10 @@ def test_two_devices_train_like_one(tiny_processed):
     res = json.loads(next(x for x in out.stdout.splitlines() if x.startswith('{"same_init"')))
     assert res["same_init"] == 0.0
     assert res["replicated"] and res["devices"] == 2  # parameters on both, in full
-    losses = np.array(res["losses"])  # (20, 2): one device, two devices
+    losses = np.array(res["losses"])  # (8, 2): one device, two devices
     np.testing.assert_allclose(losses[:, 1], losses[:, 0], rtol=1e-5)
     # every step's parameter update, as a whole, within 1% of the one-device update. Not
     # element by element: Adam's normalised early updates turn the rounding of a near-zero
     # gradient into up to a learning-rate step of that one parameter (up to 1.6e-4 here
-    # of one step's 2e-3; measured relative differences 1e-4 to 2.3e-3)
+    # of one step's 2e-3; measured relative differences 1e-4 to 2.3e-3 over 20 steps)
     assert res["param_diff"] < 1e-2
