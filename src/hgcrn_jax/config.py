@@ -265,7 +265,8 @@ class ModelConfig:
         follow: what holds each road user's modes behind the car ahead of it in its lane
             (``model.follow``): kinematic (that car's constant-acceleration path), world
             (its own mode k, for the multi-agent track's worlds) or none. Applied to the
-            forecast after the decoder, at prediction time: training is the same for all.
+            forecast after the decoder, at prediction time (training's validation
+            included): the gradient steps are the same for all.
         dtype: compute dtype of the encoder (``model.precision``): bfloat16 runs its
             matmuls and activations in bf16; parameters, optimizer state, decoder and
             loss stay float32.
