@@ -30,7 +30,13 @@ import math
 import jax
 import jax.numpy as jnp
 
-from hgcrn_jax.model.decoder import current_state, kinematic_path, longitudinal_accel
+from hgcrn_jax.model.decoder import (
+    _to_local,
+    _to_scene,
+    current_state,
+    kinematic_path,
+    longitudinal_accel,
+)
 from hgcrn_jax.model.graph_batch import COORD_SCALE
 from hgcrn_jax.scenario import ROAD_USERS, STEP_S
 
@@ -75,13 +81,10 @@ def kinematic_paths(batch: dict[str, jax.Array], num_future: int) -> jax.Array:
     disp = jnp.swapaxes(disp, 0, 1).reshape(P, B * A, -1)  # (P, N, TAU * 3)
     flat = state.reshape(B * A, 6).at[:, :2].multiply(COORD_SCALE)
     pos, head, vel = current_state(flat)
-    c, s = head[:, :1], head[:, 1:]
-    v_loc = jnp.concatenate([c * vel[:, :1] + s * vel[:, 1:], -s * vel[:, :1] + c * vel[:, 1:]], -1)
     t = STEP_S * jnp.arange(1, num_future + 1, dtype=jnp.float32)
-    path = kinematic_path(v_loc, longitudinal_accel(disp, head), t)  # (N, F, 2) agent frame
-    x, y = path[..., 0], path[..., 1]
-    scene = jnp.stack([c * x - s * y, s * x + c * y], -1) + pos[:, None]
-    return scene.reshape(B, A, num_future, 2)
+    accel = longitudinal_accel(disp, head)
+    path = kinematic_path(_to_local(vel, head), accel, t)  # (N, F, 2) agent frame
+    return (_to_scene(path, head) + pos[:, None]).reshape(B, A, num_future, 2)
 
 
 def clamp_behind(
