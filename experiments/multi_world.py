@@ -27,14 +27,27 @@ from experiments import quality
 from experiments.harness import parser, write_results
 from hgcrn_jax.checkpoints import quiet_checkpoint_logs
 from hgcrn_jax.fsutil import write_json_atomic
-from hgcrn_jax.scoring import evaluate
-from hgcrn_jax.world_metrics import WORLD_COLUMNS
+from hgcrn_jax.scoring import evaluate, load_data
+from hgcrn_jax.world_metrics import COLLISION_THRESHOLD, WORLD_COLUMNS
+from hgcrn_jax.worlds import score_worlds
 
 MARGINAL, JOINT = quality.DEFAULT_ROW, "worlds"
 WORLDS_FILE = "eval_worlds.json"
 SPLITS = ("val", "test")
 UNFOLLOWED = "model_without_follow"  # the same run's worlds with model.follow=none
 FOCAL = ("minFDE@1", "minFDE@6")
+RECORDED = "recorded_future"  # the data's own future as one world: its actorCR is the data's
+
+
+def recorded_future(data: Path, cfg) -> dict[str, dict]:
+    """The world metrics of each split's recorded future taken as a scene's one world:
+    zero errors, and the actorCR of the data itself (actors of the truth that come
+    within the collision threshold of each other, as pedestrians walking together do)."""
+    out = {}
+    for split in SPLITS:
+        d, _, _ = load_data(data / split, cfg)
+        out[split] = score_worlds(d, d["target"][:, :, None], np.ones((len(d["target"]), 1)))
+    return out
 
 
 def run_worlds(row: str, seed: int, data: Path, runs: Path) -> dict:
@@ -84,6 +97,13 @@ def table(results: dict[str, list[dict]], split: str) -> list[str]:
         + " | ".join(f"{cv[c]:.3f}" for c in WORLD_COLUMNS)
         + " |"
     )
+    if RECORDED in results:
+        rec = results[RECORDED][split]
+        lines.append(
+            "| recorded future (one world: the data's own collisions) | - | "
+            + " | ".join(f"{rec[c]:.3f}" for c in WORLD_COLUMNS)
+            + " |"
+        )
     names = {MARGINAL: "modes joined by index (default recipe)", JOINT: "joint decoder (worlds)"}
     for row, label in names.items():
         rs = results.get(row, [])
@@ -136,7 +156,12 @@ def targets(results: dict[str, list[dict]]) -> list[tuple[str, bool, str]]:
             )
         )
     (jm, _), (bm, _) = stat(JOINT, "actorCR@6"), stat(MARGINAL, "actorCR@6")
-    out.append(("joint actorCR@6 <= half the joined", jm <= bm / 2, f"{jm:.3f} vs {bm:.3f}"))
+    floor = (
+        f"; the recorded future's own: {results[RECORDED]['test']['actorCR@6']:.3f}"
+        if RECORDED in results
+        else ""
+    )
+    out.append(("joint actorCR@6 <= half the joined", jm <= bm / 2, f"{jm:.3f} vs {bm:.3f}{floor}"))
     for k in FOCAL:
         (jm, js) = _stats([r["focal"]["test"][k] for r in results[JOINT]])
         (bm, bs) = _stats([r["focal"]["test"][k] for r in results[MARGINAL]])
@@ -164,7 +189,11 @@ def report(results: dict[str, list[dict]], argv_line: str) -> str:
         "in its lane (`hgcrn_jax.model.follow`): kinematic behind that car's "
         "constant-acceleration path, world behind its mode of the same world; the "
         "`model.follow=none` rows are the same runs without it. The targets read each "
-        "model as its recipe scores it (the first row of each).",
+        "model as its recipe scores it (the first row of each). The recorded future, "
+        "taken as one world, has no error; its actorCR is the data's own: actors of the "
+        f"truth that come within {COLLISION_THRESHOLD:g} m of each other at the same step "
+        "(most of them pedestrians that walk "
+        "together), a floor for any forecaster that follows the truth.",
         "",
     ]
     for split in SPLITS:
@@ -190,11 +219,12 @@ def main(argv: list[str] | None = None) -> int:
         out=Path("experiments/results/multi_world"),
     )
     args = ap.parse_args(argv)
-    results: dict[str, list[dict]] = {}
+    results: dict = {}  # row -> its seeds' results; RECORDED -> split -> metrics
     for row in (MARGINAL, JOINT):
         for seed in args.seeds:
             print(f"== {row} seed {seed}", file=sys.stderr, flush=True)
             results.setdefault(row, []).append(run_worlds(row, seed, args.data, args.runs))
+    results[RECORDED] = recorded_future(args.data, quality.row_config(MARGINAL, args.seeds[0]))
     line = "python -m experiments.multi_world --seeds " + " ".join(map(str, args.seeds))
     write_results(args.out, report(results, line), results, echo=True)
     return 0

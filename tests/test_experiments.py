@@ -735,6 +735,8 @@ def test_the_multi_world_table_checks_the_tracks_targets(tmp_path, monkeypatch):
 
     monkeypatch.setattr(mw.quality, "run_one", fake_run_one)
     monkeypatch.setattr(mw, "evaluate", fake_evaluate)
+    recorded = {s: {**worlds(0.0), "actorCR@6": 0.01} for s in mw.SPLITS}
+    monkeypatch.setattr(mw, "recorded_future", lambda data, cfg: recorded)
     out = tmp_path / "multi_world"
     argv = ["--seeds", "0", "1", "--runs", str(tmp_path / "runs"), "--out", str(out)]
     assert mw.main(argv) == 0
@@ -749,6 +751,8 @@ def test_the_multi_world_table_checks_the_tracks_targets(tmp_path, monkeypatch):
     assert "| modes joined by index (default recipe), model.follow=kinematic | 2 | 2.005" in md
     assert "| joint < joined on avgMinFDE@6, outside the seed spread | yes |" in md
     assert "| joint actorCR@6 <= half the joined | yes |" in md  # 0.02 vs 0.05
+    assert "| recorded future (one world: the data's own collisions) | - | 0.000" in md
+    assert "0.020 vs 0.050; the recorded future's own: 0.010 |" in md
     assert "| focal minFDE@1 within the seed spread of the marginal model's | yes |" in md
     # the joint model worse than the baseline: the target is not met
     checks = dict(
