@@ -32,6 +32,9 @@ from hgcrn_jax.world_metrics import COLLISION_THRESHOLD, WORLD_COLUMNS
 from hgcrn_jax.worlds import score_worlds
 
 MARGINAL, JOINT = quality.DEFAULT_ROW, "worlds"
+# the joint decoder's rows: the track's recipe, and the same with each agent's own best mode
+# trained beside its world's (train.lambda_marginal)
+JOINTS = {JOINT: "joint decoder (worlds)", "worlds_marginal": "joint decoder + own modes"}
 WORLDS_FILE = "eval_worlds.json"
 SPLITS = ("val", "test")
 UNFOLLOWED = "model_without_follow"  # the same run's worlds with model.follow=none
@@ -104,7 +107,7 @@ def table(results: dict[str, list[dict]], split: str) -> list[str]:
             + " | ".join(f"{rec[c]:.3f}" for c in WORLD_COLUMNS)
             + " |"
         )
-    names = {MARGINAL: "modes joined by index (default recipe)", JOINT: "joint decoder (worlds)"}
+    names = {MARGINAL: "modes joined by index (default recipe)", **JOINTS}
     for row, label in names.items():
         rs = results.get(row, [])
         if rs:
@@ -128,7 +131,7 @@ def focal_table(results: dict[str, list[dict]]) -> list[str]:
         "| model | " + " | ".join(f"{s} {k}" for s in SPLITS for k in FOCAL) + " |",
         "|---|" + "---|" * (len(SPLITS) * len(FOCAL)),
     ]
-    for row in (MARGINAL, JOINT):
+    for row in (MARGINAL, *JOINTS):
         rs = results.get(row, [])
         if rs:
             cells = [_cell([r["focal"][s][k] for r in rs]) for s in SPLITS for k in FOCAL]
@@ -136,9 +139,10 @@ def focal_table(results: dict[str, list[dict]]) -> list[str]:
     return [*lines, ""]
 
 
-def targets(results: dict[str, list[dict]]) -> list[tuple[str, bool, str]]:
-    """(target, met, the numbers) for each of the track's targets, on test."""
-    if not results.get(MARGINAL) or not results.get(JOINT):
+def targets(results: dict[str, list[dict]], joint: str = JOINT) -> list[tuple[str, bool, str]]:
+    """(target, met, the numbers) for each of the track's targets, on test, of the joint
+    row ``joint``."""
+    if not results.get(MARGINAL) or not results.get(joint):
         return []
 
     def stat(row, col, where="test"):
@@ -146,7 +150,7 @@ def targets(results: dict[str, list[dict]]) -> list[tuple[str, bool, str]]:
 
     out = []
     for col in ("avgMinFDE@6", "actorMR@6"):
-        (jm, js), (bm, bs) = stat(JOINT, col), stat(MARGINAL, col)
+        (jm, js), (bm, bs) = stat(joint, col), stat(MARGINAL, col)
         met = jm + js < bm - bs
         out.append(
             (
@@ -155,7 +159,7 @@ def targets(results: dict[str, list[dict]]) -> list[tuple[str, bool, str]]:
                 f"{jm:.3f} ± {js:.3f} vs {bm:.3f} ± {bs:.3f}",
             )
         )
-    (jm, _), (bm, _) = stat(JOINT, "actorCR@6"), stat(MARGINAL, "actorCR@6")
+    (jm, _), (bm, _) = stat(joint, "actorCR@6"), stat(MARGINAL, "actorCR@6")
     floor = (
         f"; the recorded future's own: {results[RECORDED]['test']['actorCR@6']:.3f}"
         if RECORDED in results
@@ -163,7 +167,7 @@ def targets(results: dict[str, list[dict]]) -> list[tuple[str, bool, str]]:
     )
     out.append(("joint actorCR@6 <= half the joined", jm <= bm / 2, f"{jm:.3f} vs {bm:.3f}{floor}"))
     for k in FOCAL:
-        (jm, js) = _stats([r["focal"]["test"][k] for r in results[JOINT]])
+        (jm, js) = _stats([r["focal"]["test"][k] for r in results[joint]])
         (bm, bs) = _stats([r["focal"]["test"][k] for r in results[MARGINAL]])
         met = abs(jm - bm) <= max(js, bs)
         out.append(
@@ -199,10 +203,13 @@ def report(results: dict[str, list[dict]], argv_line: str) -> str:
     for split in SPLITS:
         lines += table(results, split)
     lines += focal_table(results)
-    checks = targets(results)
-    if checks:
-        lines += ["### targets (test)", "", "| target | met | numbers |", "|---|---|---|"]
-        lines += [f"| {t} | {'yes' if ok else '**no**'} | {n} |" for t, ok, n in checks]
+    for joint in JOINTS:
+        checks = targets(results, joint)
+        if checks:
+            lines += [f"### targets (test): {joint}", "", "| target | met | numbers |"]
+            lines += ["|---|---|---|"]
+            lines += [f"| {t} | {'yes' if ok else '**no**'} | {n} |" for t, ok, n in checks]
+            lines += [""]
     return "\n".join(lines) + "\n"
 
 
@@ -218,9 +225,12 @@ def main(argv: list[str] | None = None) -> int:
         runs=Path("runs/quality"),
         out=Path("experiments/results/multi_world"),
     )
+    ap.add_argument(
+        "--joint", nargs="+", default=list(JOINTS), choices=list(JOINTS), help="joint rows"
+    )
     args = ap.parse_args(argv)
     results: dict = {}  # row -> its seeds' results; RECORDED -> split -> metrics
-    for row in (MARGINAL, JOINT):
+    for row in (MARGINAL, *args.joint):
         for seed in args.seeds:
             print(f"== {row} seed {seed}", file=sys.stderr, flush=True)
             results.setdefault(row, []).append(run_worlds(row, seed, args.data, args.runs))

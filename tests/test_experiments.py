@@ -740,8 +740,9 @@ def test_the_multi_world_table_checks_the_tracks_targets(tmp_path, monkeypatch):
     out = tmp_path / "multi_world"
     argv = ["--seeds", "0", "1", "--runs", str(tmp_path / "runs"), "--out", str(out)]
     assert mw.main(argv) == 0
-    # rows x seeds x splits, each with its row's model.follow and without it
-    assert len(evaluated) == 2 * 2 * 2 * 2
+    # rows (the marginal one, two joint ones) x seeds x splits, each with its row's
+    # model.follow and without it
+    assert len(evaluated) == 3 * 2 * 2 * 2
     assert {f for r, _, f in evaluated if r.startswith(mw.JOINT)} == {"world", "none"}
     assert {f for r, _, f in evaluated if r.startswith(mw.MARGINAL)} == {"kinematic", "none"}
     md = out.with_suffix(".md").read_text()
@@ -751,6 +752,8 @@ def test_the_multi_world_table_checks_the_tracks_targets(tmp_path, monkeypatch):
     assert "| modes joined by index (default recipe), model.follow=kinematic | 2 | 2.005" in md
     assert "| joint < joined on avgMinFDE@6, outside the seed spread | yes |" in md
     assert "| joint actorCR@6 <= half the joined | yes |" in md  # 0.02 vs 0.05
+    assert "| joint decoder + own modes, model.follow=world | 2 |" in md
+    assert md.count("### targets (test): ") == len(mw.JOINTS)
     assert "| recorded future (one world: the data's own collisions) | - | 0.000" in md
     assert "0.020 vs 0.050; the recorded future's own: 0.010 |" in md
     assert "| focal minFDE@1 within the seed spread of the marginal model's | yes |" in md
@@ -765,5 +768,5 @@ def test_the_multi_world_table_checks_the_tracks_targets(tmp_path, monkeypatch):
         )
     )
     assert not checks["joint < joined on avgMinFDE@6, outside the seed spread"]
-    assert mw.main(argv) == 0 and len(evaluated) == 16  # kept in each run's folder
+    assert mw.main(argv) == 0 and len(evaluated) == 24  # kept in each run's folder
     assert out.with_suffix(".md").read_text() == md

@@ -1214,6 +1214,8 @@ def test_the_worlds_decoder_needs_the_joint_loss():
         override(SMALL, ["model.decoder=worlds"])
     with pytest.raises(ValueError, match="train.wta"):
         override(SMALL, ["train.wta=world"])
+    with pytest.raises(ValueError, match="needs train.wta=scene"):
+        override(SMALL, ["train.lambda_marginal=0.5"])
 
 
 def test_joint_winner_takes_all_trains_the_world_of_least_mean_error():
@@ -1257,6 +1259,23 @@ def test_joint_winner_takes_all_trains_the_world_of_least_mean_error():
     assert float(agent_parts["goal"]) == pytest.approx(0.0, abs=1e-6)
     assert float(joint_parts["goal"]) == pytest.approx(float(smooth_l1(jnp.asarray(1.0))) / 3)
     assert float(joint_parts["score_count"]) == 2.0
+    # with the per-agent terms beside the joint ones: each agent's own best mode as well
+    from hgcrn_jax.model.losses import across_devices
+
+    # (every target 0.25 m further on, so that even the agents' own best modes miss)
+    batch = {**batch, "target": batch["target"].at[..., 0].set(0.25)}
+    both = TrainConfig(lambda_road=0, wta="scene", lambda_marginal=0.5)
+    total, parts = loss_fn(jnp.asarray(traj), scores, batch, both)
+    _, agent_parts = loss_fn(jnp.asarray(traj), scores, batch, TrainConfig(lambda_road=0))
+    _, joint_parts = loss_fn(
+        jnp.asarray(traj), scores, batch, TrainConfig(lambda_road=0, wta="scene")
+    )
+    own_terms = float(agent_parts["goal"] + agent_parts["reg"])
+    assert own_terms > 0.0
+    assert float(parts["marginal"]) == pytest.approx(own_terms, abs=1e-6)
+    assert float(total) == pytest.approx(float(joint_parts["loss"]) + 0.5 * own_terms)
+    one = {k: v[None] for k, v in parts.items()}  # one device: the same loss
+    assert float(across_devices(total[None], one, both)[0]) == pytest.approx(float(total))
 
 
 def test_the_smooth_decoder_draws_smooth_paths_from_the_same_anchor():

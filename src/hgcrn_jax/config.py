@@ -157,6 +157,7 @@ BOUNDS: dict[str, tuple[str, float, float | None]] = {
     "train.lambda_reg": (">=", 0, None),
     "train.lambda_score": (">=", 0, None),
     "train.lambda_road": (">=", 0, None),
+    "train.lambda_marginal": (">=", 0, None),
     "train.score_margin": (">=", 0, None),
     "train.seed": (">=", 0, 2**32 - 1),
     "train.checkpoint_every": (">=", 1, None),
@@ -336,6 +337,11 @@ class TrainConfig:
             paper's) | scene (the multi-agent track's joint loss: the world, the one
             mode index k of every scored agent of a scene, of least mean goal error;
             what ``model.decoder=worlds`` trains with).
+        lambda_marginal: with wta=scene, the weight of each agent's own best mode's goal
+            and regression terms beside the joint world's (the per-agent
+            winner-takes-all as well as the joint one, so that an agent's modes also
+            cover its own future where its world is not the scene's best); 0: the joint
+            loss alone.
         seed: parameter initialisation and epoch order.
         checkpoint_every: steps between checkpoints of the latest state.
         max_steps: 0: no limit beyond epochs.
@@ -366,6 +372,7 @@ class TrainConfig:
     score_loss: str = "cross_entropy"
     loss_agents: str = "dynamic"
     wta: str = "agent"
+    lambda_marginal: float = 0.0
     seed: int = 0
     checkpoint_every: int = 200
     max_steps: int = 0
@@ -410,6 +417,11 @@ class Config:
         if self.model.decoder == "worlds" and t.wta != "scene":
             raise ValueError(
                 "model.decoder=worlds scores whole worlds: train it with train.wta=scene"
+            )
+        if t.lambda_marginal and t.wta != "scene":
+            raise ValueError(
+                "train.lambda_marginal weighs the per-agent terms beside the joint loss: "
+                "it needs train.wta=scene"
             )
         _check_memory(
             f"train.batch_size={t.batch_size}", t.batch_size, self.graph, "use a smaller batch"

@@ -7,7 +7,9 @@ k* is the mode with the smallest smooth-L1 goal error. Goal and regression losse
 smooth-L1 on k* (regression over steps 1..T-1 that are valid); the score loss is the
 cross-entropy of k* under softmax(q) (the default), or the paper's max-margin loss
 pushing q_{k*} above every other q_k by epsilon. With ``train.wta = "scene"`` (the
-multi-agent track) k* of a scene's scored agents is their joint best, ``joint_best``.
+multi-agent track) k* of a scene's scored agents is their joint best, ``joint_best``,
+and ``train.lambda_marginal`` adds the goal and regression terms of each agent's own
+best mode (``parts["marginal"]``) times that weight.
 Each term is averaged over participating agents of the whole batch.
 ``train.lambda_road`` (0.5 by default, 0 in the paper) adds ``road_loss`` for the modes
 WTA leaves untrained, judged against the lanes ``train.road_lanes`` names.
@@ -60,17 +62,20 @@ def loss_fn(
     K = traj.shape[2]
 
     goal_err = smooth_l1(traj[..., -1, :] - target[:, :, None, -1]).sum(-1)  # (B, A, K)
-    k_star = jnp.argmin(goal_err, axis=-1)  # (B, A)
-    scored = w  # the agents the score term trains
+    k_own = jnp.argmin(goal_err, axis=-1)  # (B, A)
+    k_star, scored = k_own, w  # the mode WTA trains; the agents the score term trains
     if cfg.wta == "scene":
-        k_star, scored = joint_best(goal_err, k_star, batch, w)
-    best = jnp.take_along_axis(traj, k_star[..., None, None, None], axis=2)[:, :, 0]  # (B,A,F,2)
-    l_goal = (jnp.take_along_axis(goal_err, k_star[..., None], -1)[..., 0] * w).sum() / n
-
-    step_err = smooth_l1(best[:, :, :-1] - target[:, :, :-1]).sum(-1)  # (B, A, F-1)
+        k_star, scored = joint_best(goal_err, k_own, batch, w)
     sv = tvalid[:, :, :-1].astype(traj.dtype)
-    per_agent = (step_err * sv).sum(-1) / jnp.maximum(sv.sum(-1), 1.0)
-    l_reg = (per_agent * w).sum() / n
+
+    def goal_and_reg(k: jax.Array) -> tuple[jax.Array, jax.Array]:  # k (B, A): one mode each
+        best = jnp.take_along_axis(traj, k[..., None, None, None], axis=2)[:, :, 0]  # (B,A,F,2)
+        l_goal = (jnp.take_along_axis(goal_err, k[..., None], -1)[..., 0] * w).sum() / n
+        step_err = smooth_l1(best[:, :, :-1] - target[:, :, :-1]).sum(-1)  # (B, A, F-1)
+        per_agent = (step_err * sv).sum(-1) / jnp.maximum(sv.sum(-1), 1.0)
+        return l_goal, (per_agent * w).sum() / n
+
+    l_goal, l_reg = goal_and_reg(k_star)
 
     if cfg.score_loss == "cross_entropy":
         logp = jax.nn.log_softmax(scores, axis=-1)
@@ -88,6 +93,10 @@ def loss_fn(
     parts = {"loss": total, "goal": l_goal, "reg": l_reg, "score": l_score, "agents": w.sum()}
     if cfg.wta == "scene":
         parts["score_count"] = scored.sum()
+    if cfg.lambda_marginal:  # each agent's own best mode as well as its world's
+        parts["marginal"] = sum(goal_and_reg(k_own))
+        total = total + cfg.lambda_marginal * parts["marginal"]
+        parts["loss"] = total
     if cfg.lambda_road:
         l_road, judged = road_loss_and_count(traj, batch, w, k_star, lane_radius, cfg.road_lanes)
         total = total + cfg.lambda_road * l_road
@@ -135,6 +144,8 @@ def across_devices(
         total = total + cfg.lambda_score * out["score"]
         if "road" in out:
             total = total + cfg.lambda_road * out["road"]
+        if "marginal" in out:
+            total = total + cfg.lambda_marginal * out["marginal"]
     else:
         total = mean(totals, n)
     return total, {**out, "loss": total, "agents": n.sum()}
