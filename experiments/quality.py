@@ -83,6 +83,12 @@ STEPS: list[tuple[str, str, str] | tuple[str, str, str, str]] = [
         "kinematic",
     ),
     (
+        "worlds_marginal",
+        "train.lambda_marginal=1",
+        "worlds + each scored agent's own best mode trained beside its world's"
+        " (train.lambda_marginal=1)",
+    ),
+    (
         "road_all",
         "train.road_lanes=all",
         "top_mode + the on-road term against every lane piece of the crop, not the reachable",
@@ -119,6 +125,13 @@ ROWS: dict[str, tuple[str, list[str], str]] = _rows()
 # three times as long; a row of the same table so that it is scored the same way.
 STANDARD_ROW = "standard"
 ROWS[STANDARD_ROW] = ("standard", [], "the default at d=64, 3 GCM layers, 24 epochs, lr 1e-3")
+# The standard recipe as it was shipped before the kinematic decoder and model.follow: the
+# before of the standard row (its runs are measured before and not kept).
+ROWS["standard_lanes"] = (
+    "standard",
+    ["model.decoder=lanes", "model.follow=none"],
+    "standard before: lane_candidates' decoder, no mode held behind its leader",
+)
 METRICS = METRIC_COLUMNS
 PAIRED = "ranked_by_probability"  # a row's runs scored again with model.top_mode=probability
 # a row's runs scored again with the top mode's risk weighed by the probabilities (T_top = T)
@@ -324,7 +337,7 @@ def main(argv: list[str] | None = None) -> int:
         "agent's current position (`metrics`). The rows up to smooth_paths rank modes by "
         "probability; top_mode builds on road (smooth_paths measured worse); lane_goals "
         "and road_all each build on top_mode, lane_candidates on lane_goals, kinematic on "
-        "lane_candidates, worlds on kinematic. The default "
+        "lane_candidates, worlds on kinematic, worlds_marginal on worlds. The default "
         f"recipe (what `make train` trains): {DEFAULT_ROW}; {STANDARD_ROW} is the standard "
         "recipe (`make standard`: the standard preset, the default recipe at d=64, 3 GCM "
         "layers and 24 epochs). The @1 columns of "
