@@ -62,8 +62,7 @@ def test_the_shipped_model_follows_a_car_down_a_straight_road(shipped):
     ends = traj[0, :, -1]  # (K, 2) the focal car's six endpoints
     assert (ends[:, 0] > 20.0).all() and (np.abs(ends[:, 1]) < 3.0).all()  # ahead, on its road
     assert np.linalg.norm(ends - truth[-1], axis=-1).min() < 4.0  # the truth drives 60 m
-    # (its top mode ends 58.5 m ahead, 2.6 m to the side; its most probable one 73.8 m:
-    # the README's results of the standard recipe say so)
+    # (where the top mode ends is the behaviour suite's check: experiments/behaviour.py)
 
 
 def test_eval_without_a_checkpoint_uses_the_shipped_model(
