@@ -236,6 +236,8 @@ def main(argv: list[str] | None = None) -> int:
             results.setdefault(row, []).append(run_worlds(row, seed, args.data, args.runs))
     results[RECORDED] = recorded_future(args.data, quality.row_config(MARGINAL, args.seeds[0]))
     line = "python -m experiments.multi_world --seeds " + " ".join(map(str, args.seeds))
+    if args.joint != list(JOINTS):
+        line += " --joint " + " ".join(args.joint)
     write_results(args.out, report(results, line), results, echo=True)
     return 0
 
