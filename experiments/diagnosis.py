@@ -348,18 +348,25 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--mix", nargs="*", default=[], help="splits only classified (train)")
     add_shared(ap, "real", None)
     add_shared(ap, "out", Path("experiments/results/diagnosis"))
+    ap.add_argument(
+        "--follow", default=None, help="override the model's model.follow (none: without it)"
+    )
     args = ap.parse_args(argv)
     from hgcrn_jax import pretrained
     from hgcrn_jax.runs import load_model
 
     try:
         path = args.model or pretrained.path("standard")
-        model = load_model(path)
+        model = load_model(path, follow=args.follow)
         where = [(s, args.data / s, True) for s in args.splits]
         where += [(s, args.data / s, False) for s in args.mix]
         if args.real is not None:
             where.append(("real", args.real, True))
-        res = {"model": str(args.model or "shipped standard"), "splits": {}}
+        res = {
+            "model": str(args.model or "shipped standard"),
+            "follow": model.cfg.model.follow,
+            "splits": {},
+        }
         for name, p, scored in where:
             if scored:
                 data, skipped, _ = load_data(p, model.cfg)
@@ -383,11 +390,13 @@ def main(argv: list[str] | None = None) -> int:
         + [f"--data {args.data}", "--splits " + " ".join(args.splits)]
         + (["--mix " + " ".join(args.mix)] if args.mix else [])
         + ([f"--real {args.real}"] if args.real else [])
+        + ([f"--follow {args.follow}"] if args.follow else [])
     )
     lines = [
         "# Diagnosis: where the top mode's braking prior comes from",
         "",
-        f"`{cmd}` (`make diagnosis`), model: {res['model']}. Focal agents only. Classes, "
+        f"`{cmd}` (`make diagnosis`), model: {res['model']} (model.follow="
+        f"{res['follow']}). Focal agents only. Classes, "
         f"stopping and junctions as `experiments/diagnosis.py` defines them: stopped = "
         f"final speed (last 0.5 s) below {STOP_SPEED:g} m/s; turn = {TURN_DEG:g} degrees or "
         f"more; accelerate / slow = {SPEED_CHANGE:g} m/s or more up / down; near a junction = "
