@@ -115,7 +115,7 @@ def kinematic_path(v_loc: jax.Array, accel: jax.Array, t: jax.Array) -> jax.Arra
     return jnp.stack([s, v_loc[:, 1:] * t[None, :]], -1)
 
 
-def _to_local(v: jax.Array, head: jax.Array) -> jax.Array:
+def to_local(v: jax.Array, head: jax.Array) -> jax.Array:
     """Rotate scenario-frame vectors (N, ..., 2) into each agent's frame (heading (N, 2))."""
     c, s = head[:, 0], head[:, 1]
     c = c.reshape(c.shape + (1,) * (v.ndim - 2))
@@ -123,7 +123,9 @@ def _to_local(v: jax.Array, head: jax.Array) -> jax.Array:
     return jnp.stack([c * v[..., 0] + s * v[..., 1], -s * v[..., 0] + c * v[..., 1]], -1)
 
 
-def _to_scene(v: jax.Array, head: jax.Array) -> jax.Array:
+def to_scene(v: jax.Array, head: jax.Array) -> jax.Array:
+    """Rotate agent-frame vectors (N, ..., 2) back into the scenario frame (``to_local``'s
+    inverse)."""
     c, s = head[:, 0], head[:, 1]
     c = c.reshape(c.shape + (1,) * (v.ndim - 2))
     s = s.reshape(s.shape + (1,) * (v.ndim - 2))
@@ -202,7 +204,7 @@ class LaneAnchor(nn.Module):
         rows = jnp.take(lanes.rows, scene, axis=0, mode="fill", fill_value=Nl)  # (N, L)
         lane_xy = gather(lanes.coord, rows) / COORD_SCALE  # (N, L, 2) metres
         keep = gather(lanes.mask, rows)  # (N, L)
-        rel = _to_local((lane_xy - pos[:, None]) * COORD_SCALE, head)  # (N, L, 2) 10 m
+        rel = to_local((lane_xy - pos[:, None]) * COORD_SCALE, head)  # (N, L, 2) 10 m
         # per lane node once, then gathered per agent
         lane_term = nn.Dense(d, use_bias=False, name="pair_lane")(lanes.h.astype(x.dtype))
         C = lanes.candidates
@@ -268,7 +270,7 @@ class AnchoredDecoder(nn.Module):
         (N, K, F, 2) in metres in the scenario frame, scores (N, K)."""
         d, K, F = self.hidden, self.num_modes, self.num_future
         pos, head, vel = current_state(agent_state)
-        v_loc = _to_local(vel, head)  # (N, 2) m/s: forward and lateral speed
+        v_loc = to_local(vel, head)  # (N, 2) m/s: forward and lateral speed
         t = STEP_S * jnp.arange(1, F + 1, dtype=h.dtype)  # (F,)
         cv = v_loc[:, None, :] * t[None, :, None] * COORD_SCALE  # (N, F, 2) in 10 m units
         kin = [v_loc * COORD_SCALE, head]  # what a local decoder needs
@@ -312,7 +314,7 @@ class AnchoredDecoder(nn.Module):
             scores = self.world_head(zt, lanes)
         else:
             scores = MLP((d, d, 1), name="score_head")(zt)[..., 0]
-        scene = _to_scene(traj / COORD_SCALE, head)  # (N, K, F, 2) metres
+        scene = to_scene(traj / COORD_SCALE, head)  # (N, K, F, 2) metres
         return scene + pos[:, None, None], scores
 
     def world_head(self, zt: jax.Array, lanes: Lanes) -> jax.Array:

@@ -31,11 +31,11 @@ import jax
 import jax.numpy as jnp
 
 from hgcrn_jax.model.decoder import (
-    _to_local,
-    _to_scene,
     current_state,
     kinematic_path,
     longitudinal_accel,
+    to_local,
+    to_scene,
 )
 from hgcrn_jax.model.graph_batch import COORD_SCALE
 from hgcrn_jax.scenario import ROAD_USERS, STEP_S
@@ -83,8 +83,8 @@ def kinematic_paths(batch: dict[str, jax.Array], num_future: int) -> jax.Array:
     pos, head, vel = current_state(flat)
     t = STEP_S * jnp.arange(1, num_future + 1, dtype=jnp.float32)
     accel = longitudinal_accel(disp, head)
-    path = kinematic_path(_to_local(vel, head), accel, t)  # (N, F, 2) agent frame
-    return (_to_scene(path, head) + pos[:, None]).reshape(B, A, num_future, 2)
+    path = kinematic_path(to_local(vel, head), accel, t)  # (N, F, 2) agent frame
+    return (to_scene(path, head) + pos[:, None]).reshape(B, A, num_future, 2)
 
 
 def clamp_behind(
