@@ -1216,6 +1216,10 @@ def test_the_worlds_decoder_needs_the_joint_loss():
         override(SMALL, ["train.wta=world"])
     with pytest.raises(ValueError, match="needs train.wta=scene"):
         override(SMALL, ["train.lambda_marginal=0.5"])
+    from hgcrn_jax.config import TrainConfig
+
+    with pytest.raises(ValueError, match="needs train.wta=scene"):  # built by hand too
+        TrainConfig(lambda_marginal=0.5)
 
 
 def test_joint_winner_takes_all_trains_the_world_of_least_mean_error():

@@ -384,6 +384,11 @@ class TrainConfig:
 
     def __post_init__(self) -> None:
         _check_fields("train", self)
+        if self.lambda_marginal and self.wta != "scene":
+            raise ValueError(
+                "train.lambda_marginal weighs the per-agent terms beside the joint loss: "
+                "it needs train.wta=scene"
+            )
 
 
 def graph_settings_hash(graph: GraphConfig) -> str:
@@ -417,11 +422,6 @@ class Config:
         if self.model.decoder == "worlds" and t.wta != "scene":
             raise ValueError(
                 "model.decoder=worlds scores whole worlds: train it with train.wta=scene"
-            )
-        if t.lambda_marginal and t.wta != "scene":
-            raise ValueError(
-                "train.lambda_marginal weighs the per-agent terms beside the joint loss: "
-                "it needs train.wta=scene"
             )
         _check_memory(
             f"train.batch_size={t.batch_size}", t.batch_size, self.graph, "use a smaller batch"
