@@ -21,10 +21,19 @@ export GLIBC_TUNABLES ?= glibc.malloc.hugetlb=1
 
 install: $(STAMP)
 
+# uv resolves and installs the same packages as pip in seconds instead of about a minute
+# (a fresh `make test` waits that much less); INSTALLER=pip installs with pip alone, for
+# an index configured for pip only
+INSTALLER ?= uv
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
+ifeq ($(INSTALLER),uv)
+	$(BIN)/python -m pip install -q uv
+	$(BIN)/python -m uv pip install -q --python $(BIN)/python -e '.[sim,dev]'
+else
 	$(BIN)/python -m pip install -q --upgrade pip
 	$(BIN)/python -m pip install -q -e '.[sim,dev]'
+endif
 	touch $@
 
 # The embedded dataset (SUMO on real road networks, AV2 format).
