@@ -117,9 +117,11 @@ ENSEMBLE = Sweep(
 
 SWEEPS: dict[str, Sweep] = {s.name: s for s in (MODELING, COMPONENTS, ENSEMBLE)}
 
-# --quick: a whole sweep at toy size in a few minutes (what the tests run)
+# --quick: a whole sweep at toy size (16 features, one operator, 3 steps) in a few
+# minutes: what the tests run
 QUICK = (
     "model.hidden=16",
+    "model.num_gcm_layers=1",
     "train.batch_size=4",
     "train.epochs=1",
     "train.max_steps=3",

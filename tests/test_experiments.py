@@ -106,16 +106,16 @@ def test_the_quick_modeling_sweep_writes_its_table(tiny_processed, tmp_path, mon
     assert run_main([*argv, "--runs", str(runs), "--out", str(out), "--report"]) == 0
     assert (out / "modeling-quick.md").read_text() == md
     assert stamps == {p: p.stat().st_mtime_ns for p in runs.rglob("sweep_result.json")}
-    # the components sweep's GCM-2 is HeteroGCN's configuration: its run is reused, named
-    # as such, and no other variant takes it
+    # at toy size (one operator) the components sweep's GCM-1 is HeteroGCN's
+    # configuration: its run is reused, named as such, and no other variant takes it
     comp = ["components", "--quick", "--seeds", "0", "--data", str(tiny_processed)]
     assert run_main([*comp, "--runs", str(runs), "--out", str(out), "--report"]) == 0
     cmd = (out / "components-quick.md").read_text()
-    assert "| GCM-2 | 1 |" in cmd and "| GCM-3 | 1 |" not in cmd
-    assert "GCM-2 seed 0: modeling/HeteroGCN-s0" in cmd
+    assert "| GCM-1 | 1 |" in cmd and "| GCM-2 | 1 |" not in cmd
+    assert "GCM-1 seed 0: modeling/HeteroGCN-s0" in cmd
     kept = json.loads((out / "components-quick-runs.json").read_text())
-    assert list(kept) == ["GCM-2-s0"] and kept["GCM-2-s0"]["variant"] == "GCM-2"
-    assert kept["GCM-2-s0"]["val"] == store["HeteroGCN-s0"]["val"]
+    assert list(kept) == ["GCM-1-s0"] and kept["GCM-1-s0"]["variant"] == "GCM-1"
+    assert kept["GCM-1-s0"]["val"] == store["HeteroGCN-s0"]["val"]
     assert not (runs / "components-quick").exists()
 
 
