@@ -653,7 +653,9 @@ def test_ablation_variants_run(trainer_and_data, switch):
     cfg = override(SMALL, switch.split())
     model = HGCRN(cfg.model, cfg.graph)
     batch = _batch(data, budgets)
-    params = jax.jit(model.init)(jax.random.key(0), batch)
+    # op by op: no initialiser program to compile (a few seconds each, for 13 variants);
+    # the forward pass is the compiled one
+    params = model.init(jax.random.key(0), batch)
     traj, scores = jax.jit(model.apply)(params, batch)
     assert bool(jnp.all(jnp.isfinite(traj))) and bool(jnp.all(jnp.isfinite(scores)))
     p = params["params"]
