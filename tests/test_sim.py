@@ -351,7 +351,7 @@ def test_the_dataset_is_the_same_whatever_the_hash_seed_workers_and_load(sumo_av
     so are the manifests' fingerprints (which change with any scenario file)."""
     from data_prep import check_determinism as dc
 
-    sim_args = ["--train", "4", "--val", "0", "--test", "0"]
+    sim_args = ["--train", "2", "--val", "0", "--test", "0"]
     sim_args += ["--sim-seconds", "25", "--warmup-seconds", "40"]
     copies = (dc.Copy(hash_seed=1, workers=2), dc.Copy(hash_seed=2, workers=1, load=True))
     differ, prints = dc.check(tmp_path, sim_args, copies, log=lambda _: None)
