@@ -2,11 +2,11 @@
 with the full per-scenario budgets and with the run's buckets, and batch-1 latency both
 ways (alternating rounds over the same scenes, after compiling every shape).
 
-    python -m experiments.bench_buckets [--checkpoint RUN] [--data data/processed/tiny/val]
+    python -m experiments.bench_buckets [--run-dir RUN] [--data data/processed/tiny/val]
 
 Rows are lane nodes and edges (per snapshot for E1/E3, per relation for the map), the
 arrays the operators' matmuls and gathers run over; their padded share is the share of
-that work spent on padding. Without ``--checkpoint`` the shipped standard model is used
+that work spent on padding. Without ``--run-dir`` the shipped standard model is used
 (with buckets fitted on ``--data`` where the model has none).
 """
 

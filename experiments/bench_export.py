@@ -4,9 +4,9 @@ time to load it, and batch-1 latency on a raw AV2 scenario, split into the host'
 The live and the exported program are timed alternately in one run, so both face the
 same machine state; the ratio's spread is over the alternations.
 
-    python -m experiments.bench_export [--checkpoint RUN] [--scenario DIR] [--reps 20]
+    python -m experiments.bench_export [--run-dir RUN] [--scenario DIR] [--reps 20]
 
-Without ``--checkpoint`` the shipped standard model is used.
+Without ``--run-dir`` the shipped standard model is used.
 """
 
 from __future__ import annotations

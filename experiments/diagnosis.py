@@ -5,7 +5,7 @@ of their speed and place really stop, and the behaviour mix of each split.
     python -m experiments.diagnosis --data data/sim --real ../shared/data/av2 --mix train
 
 For the val and test splits of ``--data`` (raw AV2 scenario folders, or preprocessed
-splits) and the raw scenes of ``--real``, the model (``--model``: the shipped
+splits) and the raw scenes of ``--real``, the model (``--run-dir``: the shipped
 ``standard`` by default) forecasts every focal agent; ``--mix`` splits are only
 classified (no forecast). Definitions (constants below):
 - speed now: the focal agent's distance over its last 0.5 s observed, / 0.5 s; final
@@ -35,6 +35,7 @@ import numpy as np
 
 from experiments.harness import Arg, add_shared, parser, write_results
 from hgcrn_jax.checkpoints import quiet_checkpoint_logs
+from hgcrn_jax.cli import add_run_dir_arg
 from hgcrn_jax.errors import InputError, UserError
 from hgcrn_jax.prediction import constant_velocity, predict_split, probabilities
 from hgcrn_jax.scenario import STEP_S
@@ -342,7 +343,7 @@ def tables(res: dict) -> list[str]:
 def main(argv: list[str] | None = None) -> int:
     quiet_checkpoint_logs()
     ap = parser(__doc__)
-    ap.add_argument("--model", type=Path, default=None, help="run or model folder (shipped)")
+    add_run_dir_arg(ap, "--model", dest="model", help="run or model folder (shipped)")
     add_shared(ap, "data", Arg(Path("data/sim"), help="holds val/ and test/"))
     ap.add_argument("--splits", nargs="*", default=["val", "test"], help="forecast and scored")
     ap.add_argument("--mix", nargs="*", default=[], help="splits only classified (train)")
@@ -386,7 +387,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     cmd = "python -m experiments.diagnosis" + " ".join(
         [""]
-        + ([f"--model {args.model}"] if args.model else [])
+        + ([f"--run-dir {args.model}"] if args.model else [])
         + [f"--data {args.data}", "--splits " + " ".join(args.splits)]
         + (["--mix " + " ".join(args.mix)] if args.mix else [])
         + ([f"--real {args.real}"] if args.real else [])

@@ -2,13 +2,13 @@
 its along-track and cross-track parts (the agent's heading now), for the agents whose
 true endpoint lies straight ahead and for those that turn off it.
 
-    python -m experiments.error_breakdown --checkpoint runs/default \\
+    python -m experiments.error_breakdown --run-dir runs/default \\
         --data data/processed/tiny/test --out experiments/results/error_breakdown.md
 
-``--checkpoint`` is a run directory or a model folder (without it: the shipped standard
+``--run-dir`` is a run directory or a model folder (without it: the shipped standard
 model). An agent "turns" when its true endpoint lies more than ``--turn-offset`` metres to
 the side of the line through its current position along its heading. A table row is one
-model; several ``--checkpoint`` flags give several rows in one report.
+model; several ``--run-dir`` flags give several rows in one report.
 """
 
 from __future__ import annotations
@@ -89,7 +89,7 @@ def main(argv: list[str] | None = None) -> int:
         traj, _ = predict_split(m.predict, m.params, data, m.budgets)
         name = "shipped standard" if args.checkpoint is None else str(ckpt)
         rows[name] = breakdown(np.asarray(traj)[:, 0, :, -1], data, args.turn_offset)
-    flags = "".join(f" --checkpoint {c}" for c in args.checkpoint or [])
+    flags = "".join(f" --run-dir {c}" for c in args.checkpoint or [])
     command = f"python -m experiments.error_breakdown{flags} --data {args.data}"
     md = report(rows, command, args.turn_offset)
     write_markdown(args.out, md, echo=True)

@@ -1,7 +1,7 @@
 """A grid of eval figures for the README: a run's forecasts of the first scenes of a
 split, drawn by eval's own ``--plot-dir`` figures and tiled into one image.
 
-    python -m experiments.figure_grid --checkpoint runs/default \\
+    python -m experiments.figure_grid --run-dir runs/default \\
         --data data/processed/tiny/test --out experiments/results/figures_default.png
 """
 

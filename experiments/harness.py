@@ -30,6 +30,8 @@ from typing import Any
 
 import numpy as np
 
+from hgcrn_jax.cli import add_run_dir_arg
+
 RESULTS = Path("experiments/results")  # where every script writes by default (from the root)
 
 # ---------------------------------------------------------------- shared arguments
@@ -61,6 +63,9 @@ SHARED: dict[str, dict[str, Any]] = {
     "checkpoint": {"type": Path, "help": "a run or model folder"},
     "models": {"type": Path, "nargs": "+", "help": "runs or model folders"},
 }
+# shared arguments that name run directories: spelt ``--run-dir`` as in the library's
+# commands (``cli.add_run_dir_arg``), their older names kept as aliases
+RUN_DIR_ARGS = frozenset({"checkpoint", "models"})
 
 
 @dataclass(frozen=True)
@@ -88,7 +93,12 @@ def add_shared(ap: argparse.ArgumentParser, name: str, spec: Any = None) -> None
         kw["required"] = True
     else:
         kw["default"] = list(arg.default) if isinstance(arg.default, list) else arg.default
-    ap.add_argument("--" + name.replace("_", "-"), *arg.aliases, **kw)
+    flag = "--" + name.replace("_", "-")
+    if name in RUN_DIR_ARGS:
+        del kw["type"]
+        add_run_dir_arg(ap, flag, *arg.aliases, **{"dest": name, **kw})
+    else:
+        ap.add_argument(flag, *arg.aliases, **kw)
 
 
 def parser(doc: str | None, **shared: Any) -> argparse.ArgumentParser:

@@ -4,7 +4,7 @@ the plain softmax(scores / T); eval then gives the top probability to the
 scenes of each trained model (``calibration.calibration_halves``) and scores both on the
 odd val scenes and on test, with the probabilities eval reports.
 
-    python -m experiments.temperature_fit --models src/hgcrn_jax/pretrained/standard \\
+    python -m experiments.temperature_fit --run-dir src/hgcrn_jax/pretrained/standard \\
         runs/quality/standard-s1 --data data/processed/tiny
 
 Writes ``experiments/results/temperature_fit.md``.
@@ -55,7 +55,7 @@ def main(argv: list[str] | None = None) -> int:
     lines = [
         "# The softmax temperature: fitted on the plain softmax or on the ranked probabilities",
         "",
-        "`python -m experiments.temperature_fit --models "
+        "`python -m experiments.temperature_fit --run-dir "
         + " ".join(map(str, args.models))
         + f" --data {args.data}`: T fitted on the even val scenes, both columns scored with "
         "the probabilities eval reports (the top mode by the run's `model.top_mode`); focal "

@@ -7,7 +7,7 @@ this fits both as training does (T on the even val scenes, T_top on all of val) 
 scores val (which T_top has seen), the ``--report`` split (test) and any raw scenes both
 ways, with the probabilities eval reports.
 
-    python -m experiments.top_mode_fit --models src/hgcrn_jax/pretrained/standard \\
+    python -m experiments.top_mode_fit --run-dir src/hgcrn_jax/pretrained/standard \\
         runs/quality/standard-s1 runs/quality/standard-s2 --real ../shared/data/av2
 
 Writes ``experiments/results/top_mode_fit.md`` and ``.json``.
@@ -99,7 +99,7 @@ def main(argv: list[str] | None = None) -> int:
     lines = [
         "# The top mode's risk temperature: T_top = T (before) against T_top fitted (after)",
         "",
-        "`python -m experiments.top_mode_fit --models "
+        "`python -m experiments.top_mode_fit --run-dir "
         + " ".join(map(str, args.models))
         + f" --data {args.data}"
         + (f" --report {args.report}" if args.report != "test" else "")

@@ -33,7 +33,15 @@ def train_once(data: Path, run: Path, preset: str, sets: list[str], hash_seed: i
     cmd += ["--run-dir", str(run)] + [a for s in sets for a in ("--set", s)]
     t0 = time.time()
     subprocess.run(cmd, env=env, check=True, stdout=subprocess.DEVNULL)
-    pkg = [sys.executable, "-m", "hgcrn_jax.package", "--run", str(run), "--out", str(run / "m")]
+    pkg = [
+        sys.executable,
+        "-m",
+        "hgcrn_jax.package",
+        "--run-dir",
+        str(run),
+        "--out",
+        str(run / "m"),
+    ]
     subprocess.run(pkg, env=env, check=True, stdout=subprocess.DEVNULL)
     return time.time() - t0
 

@@ -61,3 +61,12 @@ def test_the_run_directory_is_run_dir_everywhere_and_the_old_name_stays(
         assert main([flag, str(missing), *more]) == 2
         errors.append(capsys.readouterr().err)
     assert errors[0] == errors[1] and f"{missing}: run directory does not exist" in errors[0]
+
+
+@pytest.mark.parametrize(("name", "old"), [("checkpoint", "--checkpoint"), ("models", "--models")])
+def test_the_experiments_take_run_dir_and_keep_their_old_names(name, old):
+    from experiments.harness import parser
+
+    ap = parser(None, **{name: None})
+    new, before = (vars(ap.parse_args([flag, "runs/a"])) for flag in ("--run-dir", old))
+    assert new == before and new[name] in (Path("runs/a"), [Path("runs/a")])

@@ -270,7 +270,7 @@ def test_the_error_breakdown_reports_a_trained_run(trained_run, tiny_processed, 
     argv = ["--checkpoint", str(trained_run), "--data", str(tiny_processed / "val")]
     assert breakdown_main([*argv, "--out", str(out)]) == 0
     md = out.read_text()
-    assert f"--checkpoint {trained_run}" in md and f"| {trained_run} | turns |" in md
+    assert f"--run-dir {trained_run}" in md and f"| {trained_run} | turns |" in md
 
 
 def test_the_temperature_fit_report_scores_both_fits(trained_run, tiny_processed, tmp_path):

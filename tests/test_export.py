@@ -20,7 +20,7 @@ LOADER = """
 import importlib.abc
 import sys
 
-BANNED = ("hgcrn_jax.model", "hgcrn_jax.training", "hgcrn_jax.inference", "hgcrn_jax.runs",
+BANNED = ("hgcrn_jax.model", "hgcrn_jax.training", "hgcrn_jax.train_step", "hgcrn_jax.runs",
           "flax", "optax", "orbax")
 
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import argparse
 from dataclasses import replace
+from pathlib import Path
 
 from hgcrn_jax.config import Config, override
 from hgcrn_jax.configs import PRESETS, preset
@@ -49,6 +50,13 @@ def add_trust_args(ap: argparse.ArgumentParser) -> None:
         "a plugin of yours to import first (repeatable): a module the folder's config names, "
         "or your copy of a plugin file it holds (same sha256; no --trust-plugins needed)",
     )
+
+
+def add_run_dir_arg(ap, *aliases: str, dest: str = "run_dir", **kw) -> None:
+    """The one run-directory flag, ``--run-dir RUN_DIR`` (a training run, or a model
+    folder where a command reads one), with a command's older names for it kept as
+    ``aliases``. ``ap`` is a parser or a group of one; ``kw`` are argparse's keywords."""
+    ap.add_argument("--run-dir", *aliases, dest=dest, type=Path, metavar="RUN_DIR", **kw)
 
 
 def config_from_args(args: argparse.Namespace) -> Config:

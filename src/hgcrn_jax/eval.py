@@ -21,7 +21,7 @@ from pathlib import Path
 
 from hgcrn_jax import pretrained
 from hgcrn_jax.checkpoints import quiet_checkpoint_logs
-from hgcrn_jax.cli import add_trust_args
+from hgcrn_jax.cli import add_run_dir_arg, add_trust_args
 from hgcrn_jax.config import CHOICES
 from hgcrn_jax.ensemble import WEIGHTS
 from hgcrn_jax.errors import MissingFileError, UserError
@@ -50,12 +50,10 @@ def parser() -> argparse.ArgumentParser:
     per flag, long but flat."""
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     who = ap.add_mutually_exclusive_group()
-    who.add_argument(
-        "--run-dir",
+    add_run_dir_arg(
+        who,
         "--checkpoint",
         dest="checkpoint",
-        type=Path,
-        metavar="RUN_DIR",
         help="training run directory or model folder (its config.json is used); "
         "--checkpoint is the same",
     )

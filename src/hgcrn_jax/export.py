@@ -35,7 +35,7 @@ import numpy as np
 from hgcrn_jax import schema
 from hgcrn_jax.batching import full_budgets
 from hgcrn_jax.checkpoints import quiet_checkpoint_logs
-from hgcrn_jax.cli import add_trust_args
+from hgcrn_jax.cli import add_run_dir_arg, add_trust_args
 from hgcrn_jax.errors import MissingFileError, UserError
 from hgcrn_jax.fsutil import check_output_file, write_bytes_atomic
 from hgcrn_jax.hostenv import use_xla_flags
@@ -123,13 +123,11 @@ def main(argv: list[str] | None = None) -> int:
     use_xla_flags()  # XLA's CPU flags, before this command's first JAX computation
     quiet_checkpoint_logs()
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    ap.add_argument(
-        "--run-dir",
+    add_run_dir_arg(
+        ap,
         "--checkpoint",
         dest="checkpoint",
-        type=Path,
         required=True,
-        metavar="RUN_DIR",
         help="a training run or model folder; --checkpoint is the same",
     )
     ap.add_argument("--out", type=Path, required=True, help="the artifact file to write")

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from hgcrn_jax.checkpoints import quiet_checkpoint_logs
-from hgcrn_jax.cli import add_trust_args
+from hgcrn_jax.cli import add_run_dir_arg, add_trust_args
 from hgcrn_jax.errors import OutputError, UserError
 from hgcrn_jax.fsutil import ensure_dir, write_bytes_atomic, write_json_atomic
 from hgcrn_jax.hostenv import use_xla_flags
@@ -95,14 +95,8 @@ def main(argv: list[str] | None = None) -> int:
     use_xla_flags()  # XLA's CPU flags, before this command's first JAX computation
     quiet_checkpoint_logs()
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    ap.add_argument(
-        "--run-dir",
-        "--run",
-        dest="run",
-        type=Path,
-        required=True,
-        metavar="RUN_DIR",
-        help="a training run directory; --run is the same",
+    add_run_dir_arg(
+        ap, "--run", dest="run", required=True, help="a training run directory; --run is the same"
     )
     ap.add_argument("--out", type=Path, required=True, help="the model folder to write")
     add_trust_args(ap)

@@ -19,7 +19,7 @@ import jax
 
 from hgcrn_jax import distributed
 from hgcrn_jax.checkpoints import quiet_checkpoint_logs
-from hgcrn_jax.cli import add_config_args, config_from_args
+from hgcrn_jax.cli import add_config_args, add_run_dir_arg, config_from_args
 from hgcrn_jax.distributed import Cluster
 from hgcrn_jax.errors import MissingFileError, UserError
 from hgcrn_jax.hostenv import use_hugepages, use_xla_flags
@@ -37,11 +37,8 @@ def main(argv: list[str] | None = None) -> int:
         default=Path("data/processed/tiny"),
         help="preprocessed dataset root (with train/ and val/)",
     )
-    ap.add_argument(
-        "--run-dir",
-        type=Path,
-        default=Path("runs/default"),
-        help="checkpoints, config and logs (runs/default)",
+    add_run_dir_arg(
+        ap, default=Path("runs/default"), help="checkpoints, config and logs (runs/default)"
     )
     ap.add_argument(
         "--stop-after",
