@@ -369,7 +369,7 @@ def test_checkpoint_restore_gives_an_identical_next_step(trainer_and_data, tmp_p
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 
 
-def test_kill_during_training_then_resume(tiny_processed, tmp_path):
+def test_kill_during_training_then_resume(tiny_processed, tmp_path, capsys):
     run = tmp_path / "run"
     cmd = [
         sys.executable,
@@ -417,15 +417,12 @@ def test_kill_during_training_then_resume(tiny_processed, tmp_path):
     steps = sorted(int(p.name) for p in ckpt.glob("*") if p.name.isdigit())
     assert steps, "no checkpoint was written before the kill"
     saved = max(steps)
-    out = subprocess.run(
-        cmd[:-1] + ["train.epochs=200", "--set", f"train.max_steps={saved + 2}"],
-        cwd=ROOT,
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
-    assert "another configuration" in out.stderr  # max_steps changed: config differs
+    from hgcrn_jax import train as train_cli
+
+    # max_steps changed: the configuration differs (in this process: it stops before JAX)
+    capsys.readouterr()
+    assert train_cli.main([*cmd[3:], "--set", f"train.max_steps={saved + 2}"]) == 2
+    assert "another configuration" in capsys.readouterr().err
     out = subprocess.run(
         cmd + ["--stop-after", "2"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=300
     )
