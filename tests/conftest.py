@@ -114,19 +114,16 @@ def trained_run(tiny_processed, tmp_path_factory):
 # starts with its share of them, every ``workers``-th: worksteal hands worker i the i-th
 # contiguous slice of the collection, and steals from a slice's end, so without this two
 # of them could run one after the other on one worker, or one start last while the other
-# worker sits idle. With two workers the two quick sweeps (4th and 8th) share one: their
-# default-recipe runs are one configuration, whose programs that process then builds
-# once (``train_step._step_program``, ``prediction._apply_program``). Only the order of
-# the tests changes.
+# worker sits idle. With two workers the two quick sweeps share one: their default-recipe
+# runs are one configuration, whose programs that process then builds once
+# (``train_step._step_program``, ``prediction._apply_program``). Only the order of the
+# tests changes.
 LONGEST_FIRST = (
     "tests/test_multihost.py::test_two_processes_train_like_one_device_and_resume",
-    "tests/test_experiments.py::test_the_ab_benchmarks_time_both_sides_in_turns",
-    "tests/test_end_to_end.py::",
     "tests/test_experiments.py::test_the_quick_modeling_sweep_writes_its_table",
-    "tests/test_sim.py::test_the_dataset_is_the_same_whatever_the_hash_seed",
-    "tests/test_model.py::test_kill_during_training_then_resume",
-    "tests/test_input_pipeline.py::test_training_streams_and_resumes_to_the_same",
+    "tests/test_end_to_end.py::",
     "tests/test_experiments.py::test_the_quick_ensemble_sweep_reports_its_gain",
+    "tests/test_model.py::test_kill_during_training_then_resume",
 )
 
 
