@@ -130,10 +130,20 @@ def rank_top_mode(
         return probs
     if how != "expected_error":
         raise ValueError(f"model.top_mode={how!r}: expected_error or probability")
-    w = probs if weights is None else weights
+    return put_first(probs, endpoint_risk(traj, probs if weights is None else weights))
+
+
+def endpoint_risk(traj: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """traj (..., K, F, 2), weights (..., K) -> (..., K): each mode's expected endpoint
+    distance to the others', sum_j w_j |end_k - end_j| (``rank_top_mode``'s risk)."""
     end = traj[..., -1, :]  # (..., K, 2)
     dist = np.linalg.norm(end[..., :, None, :] - end[..., None, :, :], axis=-1)  # (..., K, K)
-    risk = (dist * w[..., None, :]).sum(-1)  # (..., K)
+    return (dist * weights[..., None, :]).sum(-1)
+
+
+def put_first(probs: np.ndarray, risk: np.ndarray) -> np.ndarray:
+    """probs (..., K) with the mode of least ``risk`` (..., K) and the most probable one
+    swapping probabilities, so the former is the top mode."""
     central, top = risk.argmin(-1)[..., None], probs.argmax(-1)[..., None]
     out = probs.copy()
     np.put_along_axis(out, central, np.take_along_axis(probs, top, -1), -1)
