@@ -34,7 +34,11 @@ from hgcrn_jax.worlds import score_worlds
 MARGINAL, JOINT = quality.DEFAULT_ROW, "worlds"
 # the joint decoder's rows: the track's recipe, and the same with each agent's own best mode
 # trained beside its world's (train.lambda_marginal)
-JOINTS = {JOINT: "joint decoder (worlds)", "worlds_marginal": "joint decoder + own modes"}
+JOINTS = {
+    JOINT: "joint decoder (worlds)",
+    "worlds_marginal": "joint decoder + own modes",
+    "worlds_collision": "joint decoder + own modes + collision term",
+}
 WORLDS_FILE = "eval_worlds.json"
 SPLITS = ("val", "test")
 UNFOLLOWED = "model_without_follow"  # the same run's worlds with model.follow=none

@@ -75,6 +75,13 @@ STEPS: list[tuple[str, str, str] | tuple[str, str, str, str]] = [
         "lane_candidates",
     ),
     (
+        "free_roads",
+        "",
+        "kinematic trained on the training split with the generated quarter of"
+        " free-flowing streets (a fifth of it; val and test unchanged)",
+        "kinematic",
+    ),
+    (
         "worlds",
         "model.decoder=worlds train.wta=scene model.follow=world",
         "kinematic + one score per world from a scene-level head, joint"
@@ -87,6 +94,12 @@ STEPS: list[tuple[str, str, str] | tuple[str, str, str, str]] = [
         "train.lambda_marginal=1",
         "worlds + each scored agent's own best mode trained beside its world's"
         " (train.lambda_marginal=1)",
+    ),
+    (
+        "worlds_collision",
+        "train.lambda_collision=1",
+        "worlds_marginal + the actors of each world kept 1 m apart where the truth keeps"
+        " them apart (train.lambda_collision=1)",
     ),
     (
         "road_all",
@@ -337,7 +350,10 @@ def main(argv: list[str] | None = None) -> int:
         "agent's current position (`metrics`). The rows up to smooth_paths rank modes by "
         "probability; top_mode builds on road (smooth_paths measured worse); lane_goals "
         "and road_all each build on top_mode, lane_candidates on lane_goals, kinematic on "
-        "lane_candidates, worlds on kinematic, worlds_marginal on worlds. The default "
+        "lane_candidates, worlds on kinematic, worlds_marginal on worlds, worlds_collision on "
+        "worlds_marginal; free_roads is kinematic trained on another training split (the "
+        "simulator's mix with the generated quarter, `data_prep/sim/catalog.py`), every "
+        "other row on the mix before it. The default "
         f"recipe (what `make train` trains): {DEFAULT_ROW}; {STANDARD_ROW} is the standard "
         "recipe (`make standard`: the standard preset, the default recipe at d=64, 3 GCM "
         "layers and 24 epochs). The @1 columns of "

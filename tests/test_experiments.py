@@ -740,9 +740,10 @@ def test_the_multi_world_table_checks_the_tracks_targets(tmp_path, monkeypatch):
     out = tmp_path / "multi_world"
     argv = ["--seeds", "0", "1", "--runs", str(tmp_path / "runs"), "--out", str(out)]
     assert mw.main(argv) == 0
-    # rows (the marginal one, two joint ones) x seeds x splits, each with its row's
+    # rows (the marginal one and the joint ones) x seeds x splits, each with its row's
     # model.follow and without it
-    assert len(evaluated) == 3 * 2 * 2 * 2
+    evaluations = (1 + len(mw.JOINTS)) * 2 * 2 * 2
+    assert len(mw.JOINTS) == 3 and len(evaluated) == evaluations
     assert {f for r, _, f in evaluated if r.startswith(mw.JOINT)} == {"world", "none"}
     assert {f for r, _, f in evaluated if r.startswith(mw.MARGINAL)} == {"kinematic", "none"}
     md = out.with_suffix(".md").read_text()
@@ -768,5 +769,27 @@ def test_the_multi_world_table_checks_the_tracks_targets(tmp_path, monkeypatch):
         )
     )
     assert not checks["joint < joined on avgMinFDE@6, outside the seed spread"]
-    assert mw.main(argv) == 0 and len(evaluated) == 24  # kept in each run's folder
+    assert mw.main(argv) == 0 and len(evaluated) == evaluations  # kept in each run's folder
     assert out.with_suffix(".md").read_text() == md
+
+
+def test_the_kinematic_anchor_ranks_as_shipped_at_zero_and_follows_the_kinematics_at_one():
+    """Four modes ending at 0, 30, 50 and 60 m along x; at lam = 0 the anchored risk ranks
+    as ``model.top_mode=expected_error`` does, at lam = 1 the mode nearest the
+    constant-acceleration endpoint (58 m) goes first; the set of probabilities stays."""
+    from types import SimpleNamespace
+
+    from experiments.kinematic_anchor import anchored_probs
+    from hgcrn_jax.prediction import probabilities
+
+    ends = np.array([0.0, 30.0, 50.0, 60.0])
+    traj = np.zeros((1, 4, 3, 2))
+    traj[0, :, -1, 0] = ends
+    scores = np.log(np.array([[0.4, 0.3, 0.2, 0.1]]))
+    model = SimpleNamespace(temperature=1.0, top_mode_temperature=2.0)
+    kin = np.array([[58.0, 0.0]])
+    shipped = probabilities(traj, scores, 1.0, "expected_error", 2.0)
+    np.testing.assert_allclose(anchored_probs(traj, scores, kin, model, 0.0), shipped)
+    at_one = anchored_probs(traj, scores, kin, model, 1.0)
+    assert at_one.argmax(-1).tolist() == [3]
+    np.testing.assert_allclose(np.sort(at_one), np.sort(shipped))

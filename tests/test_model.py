@@ -1281,6 +1281,55 @@ def test_joint_winner_takes_all_trains_the_world_of_least_mean_error():
     assert float(across_devices(total[None], one, both)[0]) == pytest.approx(float(total))
 
 
+def test_the_collision_term_keeps_actors_of_a_world_apart_as_the_truth_does():
+    """Three actors walk in parallel, the truth 2 m apart; a fourth, unscored, agent
+    stands on actor 0's path. Mode 0 (world 0) puts actors 0 and 1 0.5 m apart at every
+    step: the term counts both of them, 0.5 m inside the 1 m at each step, and its
+    gradient pushes them apart. Mode 1 keeps everyone where the truth is: nothing. Where
+    the truth itself has two actors 0.5 m apart, the same forecast costs nothing, and
+    the unscored agent never counts."""
+    from hgcrn_jax.config import TrainConfig
+    from hgcrn_jax.model.losses import collision_loss, loss_fn
+
+    F = 5
+    x = np.arange(1, F + 1, dtype=np.float32)
+    truth = np.stack([np.stack([x, np.full(F, y, np.float32)], -1) for y in (0, 2, 4)])
+    truth = np.concatenate([truth, np.zeros((1, F, 2), np.float32)])  # (4, F, 2)
+    world0 = truth.copy()
+    world0[1, :, 1] = 0.5  # actor 1 drifts to 0.5 m of actor 0
+    world0[3] = truth[0]  # the unscored agent on actor 0's path
+    traj = np.stack([world0, truth], axis=1)[None]  # (1, 4, K=2, F, 2)
+    batch = {
+        "target": truth[None],
+        "target_valid": np.ones((1, 4, F), bool),
+        "agent_mask": np.ones((1, 4), bool),
+        "agent_valid": np.ones((1, 2, 4), bool),
+        "agent_type": np.zeros((1, 4), np.int32),
+        "agent_scored": np.array([[True, True, True, False]]),
+    }
+    batch = {k: jnp.asarray(v) for k, v in batch.items()}
+    w = jnp.ones((1, 4))
+    term, actors = collision_loss(jnp.asarray(traj), batch, w)
+    # 2 ordered pairs (0-1, 1-0) x F steps x 0.5 m, over 3 actors x 2 worlds
+    assert float(actors) == 3.0
+    assert float(term) == pytest.approx(2 * F * 0.5 / 6, rel=1e-3)
+    grad = jax.grad(lambda t: collision_loss(t, batch, w)[0])(jnp.asarray(traj))
+    # actor 1 is above actor 0: lower loss with it further up and actor 0 further down
+    assert float(grad[0, 1, 0, :, 1].sum()) < 0 < float(grad[0, 0, 0, :, 1].sum())
+    assert float(jnp.abs(grad[0, :, 1]).max()) == 0.0  # the truthful world: no push
+    assert float(jnp.abs(grad[0, 3]).max()) == 0.0  # the unscored agent: never judged
+    near_truth = {**batch, "target": batch["target"].at[0, 1, :, 1].set(0.5)}
+    assert float(collision_loss(jnp.asarray(traj), near_truth, w)[0]) == pytest.approx(0.0)
+    cfg = TrainConfig(lambda_road=0, wta="scene", lambda_collision=2.0)
+    total, parts = loss_fn(jnp.asarray(traj), jnp.zeros((1, 4, 2)), batch, cfg)
+    _, without = loss_fn(
+        jnp.asarray(traj), jnp.zeros((1, 4, 2)), batch, TrainConfig(lambda_road=0, wta="scene")
+    )
+    assert float(total) == pytest.approx(float(without["loss"]) + 2.0 * float(term), rel=1e-5)
+    with pytest.raises(ValueError, match="needs train.wta=scene"):
+        TrainConfig(lambda_collision=1.0)
+
+
 def test_the_smooth_decoder_draws_smooth_paths_from_the_same_anchor():
     """The smooth decoder's residual lives in a Bernstein basis that vanishes at the
     start and at the goal: untrained, its paths bend gently where free per-step

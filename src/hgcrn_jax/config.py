@@ -158,6 +158,7 @@ BOUNDS: dict[str, tuple[str, float, float | None]] = {
     "train.lambda_score": (">=", 0, None),
     "train.lambda_road": (">=", 0, None),
     "train.lambda_marginal": (">=", 0, None),
+    "train.lambda_collision": (">=", 0, None),
     "train.score_margin": (">=", 0, None),
     "train.seed": (">=", 0, 2**32 - 1),
     "train.checkpoint_every": (">=", 1, None),
@@ -342,6 +343,10 @@ class TrainConfig:
             winner-takes-all as well as the joint one, so that an agent's modes also
             cover its own future where its world is not the scene's best); 0: the joint
             loss alone.
+        lambda_collision: with wta=scene, the weight of the collision term
+            (``model.losses.collision_loss``): how far actors of one world come inside
+            the track's collision distance of each other where the truth keeps them
+            apart; 0: none.
         seed: parameter initialisation and epoch order.
         checkpoint_every: steps between checkpoints of the latest state.
         max_steps: 0: no limit beyond epochs.
@@ -373,6 +378,7 @@ class TrainConfig:
     loss_agents: str = "dynamic"
     wta: str = "agent"
     lambda_marginal: float = 0.0
+    lambda_collision: float = 0.0
     seed: int = 0
     checkpoint_every: int = 200
     max_steps: int = 0
@@ -387,6 +393,11 @@ class TrainConfig:
         if self.lambda_marginal and self.wta != "scene":
             raise ValueError(
                 "train.lambda_marginal weighs the per-agent terms beside the joint loss: "
+                "it needs train.wta=scene"
+            )
+        if self.lambda_collision and self.wta != "scene":
+            raise ValueError(
+                "train.lambda_collision judges worlds, the mode k of every scored agent: "
                 "it needs train.wta=scene"
             )
 

@@ -9,7 +9,8 @@ cross-entropy of k* under softmax(q) (the default), or the paper's max-margin lo
 pushing q_{k*} above every other q_k by epsilon. With ``train.wta = "scene"`` (the
 multi-agent track) k* of a scene's scored agents is their joint best, ``joint_best``,
 and ``train.lambda_marginal`` adds the goal and regression terms of each agent's own
-best mode (``parts["marginal"]``) times that weight.
+best mode (``parts["marginal"]``) times that weight, and ``train.lambda_collision`` adds
+``collision_loss``: the actors of each world kept apart where the truth keeps them apart.
 Each term is averaged over participating agents of the whole batch.
 ``train.lambda_road`` (0.5 by default, 0 in the paper) adds ``road_loss`` for the modes
 WTA leaves untrained, judged against the lanes ``train.road_lanes`` names.
@@ -23,6 +24,7 @@ import jax.numpy as jnp
 from hgcrn_jax.config import TrainConfig
 from hgcrn_jax.model.ops import gather
 from hgcrn_jax.scenario import DYNAMIC_OBJECT_TYPES, ROAD_USERS
+from hgcrn_jax.world_metrics import COLLISION_THRESHOLD
 
 
 def smooth_l1(x: jax.Array, beta: float = 1.0) -> jax.Array:
@@ -97,6 +99,10 @@ def loss_fn(
         parts["marginal"] = sum(goal_and_reg(k_own))
         total = total + cfg.lambda_marginal * parts["marginal"]
         parts["loss"] = total
+    if cfg.lambda_collision:
+        l_col, actors = collision_loss(traj, batch, w)
+        total = total + cfg.lambda_collision * l_col
+        parts = {**parts, "loss": total, "collision": l_col, "collision_count": actors}
     if cfg.lambda_road:
         l_road, judged = road_loss_and_count(traj, batch, w, k_star, lane_radius, cfg.road_lanes)
         total = total + cfg.lambda_road * l_road
@@ -121,6 +127,32 @@ def joint_best(
     return jnp.where(joint, k_world[:, None], k_agent), jw
 
 
+def collision_loss(
+    traj: jax.Array, batch: dict[str, jax.Array], w: jax.Array
+) -> tuple[jax.Array, jax.Array]:
+    """traj (B, A, K, F, 2), the loss agents w (B, A) -> (the collision term, the actors
+    it is averaged over). World k of a scene is mode k of its scored agents in the loss
+    (``joint_best``'s actors). At every step where two actors of a world come nearer
+    than the track's collision distance (``world_metrics.COLLISION_THRESHOLD``, what
+    actorCR counts) while their true positions at that step are at least that far
+    apart, the term adds how far inside it they are (metres), summed over the pairs and
+    steps of each actor and averaged over the actors of all K worlds. Every world is
+    judged, not only the best: each is a future of the whole scene. Pairs that the truth
+    itself brings that near (people who walk together) are left alone, so the term only
+    asks for what the data shows."""
+    target, tvalid = batch["target"], batch["target_valid"]  # (B, A, F, 2), (B, A, F)
+    actor = (w > 0) & batch["agent_scored"]  # (B, A)
+    A, K = traj.shape[1], traj.shape[2]
+    apart = jnp.linalg.norm(target[:, :, None] - target[:, None], axis=-1)  # (B, A, A, F)
+    pair = actor[:, :, None, None] & actor[:, None, :, None] & ~jnp.eye(A, dtype=bool)[..., None]
+    pair = pair & tvalid[:, :, None] & tvalid[:, None] & (apart >= COLLISION_THRESHOLD)
+    rel = traj[:, :, None] - traj[:, None]  # (B, A, A, K, F, 2)
+    near = jnp.sqrt(jnp.sum(rel * rel, -1) + 1e-6)  # (B, A, A, K, F); smooth at 0
+    inside = jax.nn.relu(COLLISION_THRESHOLD - near) * pair[:, :, :, None, :]
+    count = actor.sum() * K
+    return inside.sum() / jnp.maximum(count, 1.0), actor.sum().astype(traj.dtype)
+
+
 def across_devices(
     totals: jax.Array, parts: dict[str, jax.Array], cfg: TrainConfig
 ) -> tuple[jax.Array, dict[str, jax.Array]]:
@@ -133,12 +165,14 @@ def across_devices(
     def mean(x, w):
         return (x * w).sum() / jnp.maximum(w.sum(), 1.0)
 
-    counts = ("agents", "road_count", "score_count")
+    counts = ("agents", "road_count", "score_count", "collision_count")
     out = {k: mean(v, n) for k, v in parts.items() if k not in (*counts, "loss")}
     if "road" in parts:
         out["road"] = mean(parts["road"], parts["road_count"])
     if "score_count" in parts:  # joint WTA: the score term is over the scored agents
         out["score"] = mean(parts["score"], parts["score_count"])
+    if "collision" in parts:  # over the worlds' actors
+        out["collision"] = mean(parts["collision"], parts["collision_count"])
     if cfg.loss == "hgcrn":
         total = cfg.lambda_goal * out["goal"] + cfg.lambda_reg * out["reg"]
         total = total + cfg.lambda_score * out["score"]
@@ -146,6 +180,8 @@ def across_devices(
             total = total + cfg.lambda_road * out["road"]
         if "marginal" in out:
             total = total + cfg.lambda_marginal * out["marginal"]
+        if "collision" in out:
+            total = total + cfg.lambda_collision * out["collision"]
     else:
         total = mean(totals, n)
     return total, {**out, "loss": total, "agents": n.sum()}
