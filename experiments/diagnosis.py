@@ -38,7 +38,7 @@ from hgcrn_jax.checkpoints import quiet_checkpoint_logs
 from hgcrn_jax.cli import add_run_dir_arg
 from hgcrn_jax.errors import InputError, UserError
 from hgcrn_jax.prediction import constant_velocity, predict_split, probabilities
-from hgcrn_jax.scenario import STEP_S
+from hgcrn_jax.scenario import DYNAMIC_OBJECT_TYPES, STEP_S
 from hgcrn_jax.scoring import eligible, load_data
 
 STOP_SPEED = 1.0  # m/s over the last 0.5 s: stopped
@@ -49,6 +49,13 @@ MIN_MOVE = 2.0  # metres in the last second for its direction to count
 JUNCTION_M = 30.0  # an intersection lane piece this near (and not behind): near a junction
 BEHIND_M = -5.0
 SPEED_BINS = (0.0, 1.0, 5.0, 10.0, 15.0, np.inf)  # m/s, the speed now
+STEADY_DV = 0.5  # m/s: the speed now within this of the speed 2 s before: a steady history
+STEADY_BACK = 20  # steps (2 s) back to the speed a steady history is compared with
+REACH_LATERAL = 10.0  # metres either side of the heading that count as "ahead"
+WITHIN = 0.10  # the behaviour suite's free-road tolerance on the distance covered
+MIN_STEADY_SPEED = 3.0  # m/s: the slowest steady agent the agents' table counts
+LANE_HALF = 2.5  # metres either side of an agent's heading: its lane, for an agent ahead
+AGENT_BINS = (3.0, 5.0, 10.0, 15.0, np.inf)  # m/s, the agents' table's speeds now
 CLASSES = ("cruise", "stop", "accelerate", "slow", "turn", "stand")
 INTERSECTION_FEATURE = 4  # lane_feat column (graph.lanes.LaneNodes.features)
 
@@ -85,37 +92,125 @@ def near_junction(data: dict[str, np.ndarray]) -> np.ndarray:
     return (inter & close).any(-1)
 
 
+def junction_in_reach(data: dict[str, np.ndarray], v0: np.ndarray) -> np.ndarray:
+    """(S,) bool: an intersection lane piece ahead of the focal agent (within
+    ``REACH_LATERAL`` of its heading) no farther than constant velocity takes it in the
+    6 s (and at least ``JUNCTION_M``): where nothing of the kind is in reach, nothing
+    of the map asks a steady car to stop. The model sees no lane beyond its crop
+    (``graph.lane_radius``), so neither does this."""
+    xy = data["lane_coord"]
+    inter = data["lane_mask"] & (data["lane_feat"][..., INTERSECTION_FEATURE] > 0.5)
+    reach = np.maximum(v0 * data["target"].shape[-2] * STEP_S, JUNCTION_M)[:, None]
+    ahead = (xy[..., 0] >= BEHIND_M) & (xy[..., 0] <= reach)
+    ahead &= np.abs(xy[..., 1]) <= REACH_LATERAL
+    return (inter & ahead).any(-1)
+
+
 def focal_rows(data: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-    """The focal agents with a whole future and a history over the speed window."""
+    """The focal agents with a whole future and a history over the speed window; whether
+    the history is steady (the speed of 2 s before within ``STEADY_DV`` of the speed
+    now, what the history alone shows) and the distance the truth covers."""
     focal, _ = eligible(data)
-    ok = focal[:, 0] & data["agent_history_valid"][:, 0, -1 - SPEED_WINDOW :].all(-1)
+    valid = data["agent_history_valid"][:, 0]
+    ok = focal[:, 0] & valid[:, -1 - SPEED_WINDOW :].all(-1)
     hist, fut = data["agent_history"][:, 0], data["target"][:, 0]
     cls, v0, v1 = classify(hist, fut)
-    return {"ok": ok, "class": cls, "v0": v0, "v1": v1, "junction": near_junction(data)}
+    back = hist[:, : hist.shape[1] - STEADY_BACK]
+    steady = valid[:, -1 - SPEED_WINDOW - STEADY_BACK :].all(-1)
+    steady &= np.abs(final_speed(back) - v0) < STEADY_DV
+    return {
+        "ok": ok,
+        "class": cls,
+        "v0": v0,
+        "v1": v1,
+        "junction": near_junction(data),
+        "steady": steady,
+        "in_reach": junction_in_reach(data, v0),
+        "covered": np.linalg.norm(fut[:, -1], axis=-1),
+        "cv_reach": v0 * fut.shape[1] * STEP_S,
+    }
 
 
-def classify_split(path: Path, cfg) -> tuple[dict[str, np.ndarray], int]:
-    """``focal_rows`` of every scene of a raw split, built one at a time (a training split
-    of thousands of scenes is never held whole); and how many scenes were unreadable."""
+def agent_rows(
+    data: dict[str, np.ndarray], lane_radius: float, chunk: int = 64
+) -> dict[str, np.ndarray]:
+    """Every agent the loss trains (``losses.loss_agents``: dynamic, a whole future) with
+    a steady history (as ``focal_rows``) of at least 3 m/s, in its own frame (heading =
+    its last 0.5 s of motion), where the lane crop reaches ``JUNCTION_M`` ahead of it:
+    its speed now, whether an intersection lane piece is in reach (``junction_in_reach``
+    in its frame, the reach cut at the crop's edge), whether another agent is ahead of it
+    in its lane within that reach
+    (within ``LANE_HALF`` of its heading), and the distance the truth covers."""
+    hist, hv = data["agent_history"], data["agent_history_valid"]  # (S, A, H, 2), (S, A, H)
+    fut = data["target"]
+    back = STEADY_BACK + SPEED_WINDOW
+    ok = data["agent_mask"] & hv[..., -1 - back :].all(-1) & data["target_valid"].all(-1)
+    ok &= data["agent_type"] < len(DYNAMIC_OBJECT_TYPES)
+    v0 = final_speed(hist)
+    ok &= np.abs(final_speed(hist[..., : hist.shape[2] - STEADY_BACK, :]) - v0) < STEADY_DV
+    ok &= v0 >= MIN_STEADY_SPEED
+    now = hist[..., -1, :]
+    # the lane crop ahead of it: at least JUNCTION_M, and the reach no farther than that
+    crop = lane_radius - np.linalg.norm(now, axis=-1)
+    ok &= crop >= JUNCTION_M
+    reach = np.minimum(np.maximum(v0 * fut.shape[2] * STEP_S, JUNCTION_M), crop)
+    d = now - hist[..., -1 - SPEED_WINDOW, :]
+    head = d / np.maximum(np.linalg.norm(d, axis=-1, keepdims=True), 1e-6)  # (S, A, 2)
+    side = np.stack([-head[..., 1], head[..., 0]], -1)
+    inter = data["lane_mask"] & (data["lane_feat"][..., INTERSECTION_FEATURE] > 0.5)
+    seen = data["agent_mask"] & hv[..., -1]
+    junction, ahead = np.zeros_like(ok), np.zeros_like(ok)
+    for i in range(0, len(ok), chunk):  # (chunk, A, L, 2) at a time
+        sl = slice(i, i + chunk)
+        rel = data["lane_coord"][sl, None] - now[sl, :, None]  # (c, A, L, 2)
+        x = np.einsum("cald,cad->cal", rel, head[sl])
+        y = np.einsum("cald,cad->cal", rel, side[sl])
+        r = reach[sl, :, None]
+        near = (x >= BEHIND_M) & (x <= r) & (np.abs(y) <= REACH_LATERAL)
+        junction[sl] = (inter[sl, None] & near).any(-1)
+        rel = now[sl, None] - now[sl, :, None]  # (c, A, A, 2): j relative to i
+        x = np.einsum("cijd,cid->cij", rel, head[sl])
+        y = np.einsum("cijd,cid->cij", rel, side[sl])
+        other = seen[sl, None] & ~np.eye(ok.shape[1], dtype=bool)[None]
+        ahead[sl] = (other & (x > 0) & (x <= r) & (np.abs(y) <= LANE_HALF)).any(-1)
+    covered = np.linalg.norm(fut[..., -1, :] - now, axis=-1)
+    return {
+        "v0": v0[ok],
+        "v1": final_speed(fut)[ok],
+        "junction": junction[ok],
+        "ahead": ahead[ok],
+        "ratio": covered[ok] / np.maximum(v0[ok] * fut.shape[2] * STEP_S, 1e-6),
+    }
+
+
+def classify_split(path: Path, cfg) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray], int]:
+    """``focal_rows`` and ``agent_rows`` of every scene of a raw split, built one at a time
+    (a training split of thousands of scenes is never held whole); and how many scenes
+    were unreadable."""
     from hgcrn_jax.graph.build import build_graph
     from hgcrn_jax.io import formats
     from hgcrn_jax.shards import is_preprocessed
 
+    radius = cfg.graph.lane_radius
     if is_preprocessed(path):
-        return focal_rows(load_data(path, cfg)[0]), 0
+        data = load_data(path, cfg)[0]
+        return focal_rows(data), agent_rows(data, radius), 0
     g = cfg.graph
     form = formats.for_steps(path, g.num_observed, g.num_future, preset=cfg.preset)
-    parts, skipped = [], 0
+    parts, agents, skipped = [], [], 0
     for d in form.list(path):
         try:
             arrays, _ = build_graph(*form.read(d), g, source=str(d))
         except InputError:
             skipped += 1
             continue
-        parts.append(focal_rows({k: v[None] for k, v in arrays.items()}))
+        one = {k: v[None] for k, v in arrays.items()}
+        parts.append(focal_rows(one))
+        agents.append(agent_rows(one, radius))
     if not parts:
         raise InputError(path, "no readable scenario")
-    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}, skipped
+    join = lambda ps: {k: np.concatenate([p[k] for p in ps]) for k in ps[0]}  # noqa: E731
+    return join(parts), join(agents), skipped
 
 
 def forecast_rows(model, data: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
@@ -146,6 +241,7 @@ def forecast_rows(model, data: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         "fde1": take(fde, top),
         "fde1_most_probable": take(fde, most),
         "short_by": np.linalg.norm(gt, axis=-1) - take(reach, top),
+        "top_covered": take(reach, top),
         "min_fde6": fde.min(-1),
         "cv_fde": np.linalg.norm(cv - gt, axis=-1),
         "best_stops": take(stops, fde.argmin(-1)),
@@ -192,6 +288,15 @@ def summarise(rows: dict[str, np.ndarray], with_forecasts: bool) -> dict:
                     "really_brake": _mean(r["v1"][m] <= r["v0"][m] - SPEED_CHANGE),
                 }
             )
+    out["steady"] = [
+        {
+            "in_reach": bool(j),
+            "speed": _bin_name(i),
+            **steady_cell(r, r["steady"] & (r["in_reach"] == j) & (b == i), with_forecasts),
+        }
+        for j in (False, True)
+        for i in range(1, len(SPEED_BINS) - 1)
+    ]
     if not with_forecasts:
         return out
 
@@ -226,6 +331,56 @@ def summarise(rows: dict[str, np.ndarray], with_forecasts: bool) -> dict:
         for j in (True, False)
     ]
     out["all"] = cell(np.ones(n, bool))
+    return out
+
+
+def summarise_agents(r: dict[str, np.ndarray]) -> list[dict]:
+    """``agent_rows`` by speed now, junction in reach and an agent ahead: how far they
+    went against constant velocity and how often they braked."""
+    b = np.digitize(r["v0"], AGENT_BINS[1:-1])
+    out = []
+    for i in range(len(AGENT_BINS) - 1):
+        lo, hi = AGENT_BINS[i], AGENT_BINS[i + 1]
+        for j in (False, True):
+            for a in (False, True):
+                m = (b == i) & (r["junction"] == j) & (r["ahead"] == a)
+                out.append(
+                    {
+                        "speed": f"{lo:g}+" if np.isinf(hi) else f"{lo:g}-{hi:g}",
+                        "in_reach": j,
+                        "ahead": a,
+                        "count": int(m.sum()),
+                        "ratio_median": float(np.median(r["ratio"][m])) if m.any() else None,
+                        "within": _mean(np.abs(r["ratio"][m] - 1.0) <= WITHIN),
+                        "really_brake": _mean(r["v1"][m] <= r["v0"][m] - SPEED_CHANGE),
+                    }
+                )
+    return out
+
+
+def steady_cell(r: dict[str, np.ndarray], m: np.ndarray, with_forecasts: bool) -> dict:
+    """Steady focal agents of one cell: how far they went against constant velocity
+    (distance covered / (speed now x 6 s)), how often they braked and stopped, and with
+    forecasts what the model gave them."""
+    cv = np.maximum(r["cv_reach"][m], 1e-6)
+    ratio = r["covered"][m] / cv
+    out = {
+        "count": int(m.sum()),
+        "really_brake": _mean(r["v1"][m] <= r["v0"][m] - SPEED_CHANGE),
+        "really_stop": _mean(r["v1"][m] < STOP_SPEED),
+        "ratio_median": float(np.median(ratio)) if m.any() else None,
+        "within": _mean(np.abs(ratio - 1.0) <= WITHIN),
+    }
+    if with_forecasts:
+        top = r["top_covered"][m] / cv
+        out |= {
+            "brake_mass": _mean(r["brake_mass"][m]),
+            "top_brakes": _mean(r["top_brakes"][m]),
+            "top_ratio_median": float(np.median(top)) if m.any() else None,
+            "top_within": _mean(np.abs(top - 1.0) <= WITHIN),
+            "fde1": _mean(r["fde1"][m]),
+            "cv_fde": _mean(r["cv_fde"][m]),
+        }
     return out
 
 
@@ -337,6 +492,67 @@ def tables(res: dict) -> list[str]:
             if c["count"]:
                 j = "near" if c["junction"] else "none"
                 lines.append(f"| {name} | {j} | " + _cells(c))
+    return lines + steady_table(res)
+
+
+def steady_table(res: dict) -> list[str]:
+    """What a steady history is followed by in each split, by what the history and the
+    map show (not by the future, as the classes are), and what the model gives it."""
+    lines = [
+        "",
+        "## Steady histories: what follows them, and what the model forecasts",
+        "",
+        "Focal agents whose speed now is within "
+        f"{STEADY_DV:g} m/s of their speed {STEADY_BACK * STEP_S:g} s before: what the "
+        "history alone shows, so a model can condition on it (the classes above are "
+        "defined by the future). *junction in reach*: an intersection lane piece ahead, "
+        f"within {REACH_LATERAL:g} m of the heading and no farther than constant velocity "
+        f"goes in the 6 s (at least {JUNCTION_M:g} m), as far as the model's lane crop "
+        "goes (`graph.lane_radius`). *covered / CV*: the distance the "
+        "truth (or the top mode) covers over the distance at the speed now, the median; "
+        f"*within {WITHIN:.0%}*: the share within the behaviour suite's free-road "
+        "tolerance of it.",
+        "",
+        "| split | junction in reach | speed (m/s) | n | really brake | really stop | "
+        f"covered / CV | within {WITHIN:.0%} | braking mass | top mode brakes | "
+        f"top mode covered / CV | top mode within {WITHIN:.0%} | @1 / CV |",
+        "|---" * 13 + "|",
+    ]
+    for name, s in res["splits"].items():
+        for c in s.get("steady", []):
+            if not c["count"]:
+                continue
+            j = "yes" if c["in_reach"] else "no"
+            cells = [_f(c[k], ".0%") for k in ("really_brake", "really_stop")]
+            cells += [_f(c["ratio_median"]), _f(c["within"], ".0%")]
+            cells += [_f(c.get(k), ".0%") for k in ("brake_mass", "top_brakes")]
+            cells += [_f(c.get("top_ratio_median")), _f(c.get("top_within"), ".0%")]
+            cells.append(_f(_ratio(c.get("fde1"), c.get("cv_fde"))))
+            head = f"| {name} | {j} | {c['speed']} | {c['count']} | "
+            lines.append(head + " | ".join(cells) + " |")
+    lines += [
+        "",
+        "Every agent the loss trains (dynamic, its whole future known) with a steady "
+        f"history at {MIN_STEADY_SPEED:g} m/s or more, in its own frame, where the lane "
+        f"crop reaches {JUNCTION_M:g} m ahead of it (its reach cut at the crop's edge): "
+        "what the training split teaches about a steady car. "
+        "*agent ahead*: another agent in its lane (within "
+        f"{LANE_HALF:g} m of its heading) within that reach. The behaviour suite's free "
+        "road is the row of no junction and no agent ahead.",
+        "",
+        "| split | speed (m/s) | junction in reach | agent ahead | n | covered / CV | "
+        f"within {WITHIN:.0%} | really brake |",
+        "|---" * 8 + "|",
+    ]
+    for name, s in res["splits"].items():
+        for c in s.get("agents", []):
+            if c["count"]:
+                yn = lambda b: "yes" if b else "no"  # noqa: E731
+                lines.append(
+                    f"| {name} | {c['speed']} | {yn(c['in_reach'])} | {yn(c['ahead'])} | "
+                    f"{c['count']} | {_f(c['ratio_median'])} | {_f(c['within'], '.0%')} | "
+                    f"{_f(c['really_brake'], '.0%')} |"
+                )
     return lines
 
 
@@ -368,16 +584,19 @@ def main(argv: list[str] | None = None) -> int:
             "follow": model.cfg.model.follow,
             "splits": {},
         }
+        radius = model.cfg.graph.lane_radius
         for name, p, scored in where:
             if scored:
                 data, skipped, _ = load_data(p, model.cfg)
                 skipped = len(skipped)
                 rows = {**focal_rows(data), **forecast_rows(model, data)}
+                agents = agent_rows(data, radius)
             else:
-                rows, skipped = classify_split(p, model.cfg)
+                rows, agents, skipped = classify_split(p, model.cfg)
             if skipped:
                 print(f"{name}: skipped {skipped} scenes", file=sys.stderr)
             res["splits"][name] = summarise(rows, scored)
+            res["splits"][name]["agents"] = summarise_agents(agents)
             res["splits"][name]["path"] = str(p)
     except UserError as err:
         print(f"error: {err}", file=sys.stderr)

@@ -511,6 +511,11 @@ def test_the_diagnosis_classes_and_junctions_follow_their_definitions():
     n = len(cls)
     rows = {"ok": np.ones(n, bool), "class": cls, "v0": v0, "v1": v1}
     rows["junction"] = np.array([True, True, False, False, True, True])
+    rows["steady"] = np.array([True] * 5 + [False])  # the standing one has no speed
+    rows["in_reach"] = np.array([False, True, False, False, False, False])
+    rows["covered"] = np.linalg.norm(f[:, -1], axis=-1)
+    rows["cv_reach"] = v0 * 6.0
+    rows["top_covered"] = v0 * 6.0 * 0.8  # every top mode 20% short
     stop_mass = np.array([0.5, 0.9, 0.0, 0.1, 0.2, 1.0])
     zeros = np.zeros(n)
     rows.update(
@@ -534,6 +539,12 @@ def test_the_diagnosis_classes_and_junctions_follow_their_definitions():
     assert cell["stop_mass"] == pytest.approx((0.5 + 0.9 + 0.2) / 3)
     cruise = [c for c in s["cruising_5_plus"] if c["junction"]][0]
     assert cruise["count"] == 1 and cruise["top_stops"] == 1.0
+    # steady histories by what the history shows: the four at 10 m/s with no junction in
+    # reach (cruise, accelerate, slow, turn); of them only the slow one brakes
+    free = [c for c in s["steady"] if not c["in_reach"] and c["speed"] == "10-15"][0]
+    assert free["count"] == 4 and free["really_brake"] == pytest.approx(1 / 4)
+    assert free["top_ratio_median"] == pytest.approx(0.8) and free["top_within"] == 0.0
+    assert free["within"] == pytest.approx(1 / 4)  # the cruiser alone within 10% of CV
     text = "\n".join(tables({"splits": {"val": s, "train": summarise(rows, False)}}))
     assert "| val | near | 10-15 | 3 | 33% | 53% |" in text and "| 33% | 53% | 67% |" in text
     assert "| train | 6 |" in text
@@ -542,6 +553,54 @@ def test_the_diagnosis_classes_and_junctions_follow_their_definitions():
         if rows:
             assert rows[1].count("|") == rows[0].count("|"), rows[0]
     assert "| near | 10-15 | 3 | 33% | 33% | 3 | 33% | 33% |" in text  # both splits' rates
+    assert "| val | no | 10-15 | 4 | 25% | 0% |" in text
+
+
+def test_the_diagnosis_reads_every_steady_agent_in_its_own_frame():
+    """Three cars at a steady 10 m/s in one scene, headed three ways: car 0 has nothing
+    ahead, car 1 has car 0 40 m ahead in its lane, car 2 (heading north) has an
+    intersection piece 50 m ahead. A fourth, static, and a fifth, too slow, are not
+    counted, nor a car whose reach leaves the lane crop."""
+    from experiments.diagnosis import agent_rows, summarise_agents, tables
+
+    H, F, A = 50, 60, 6
+    t = np.arange(-H + 1, F + 1) * 0.1  # history then future, now at t = 0
+    start = np.array([[0.0, 0.0], [-40.0, 0.0], [5.0, -20.0], [0, 5.0], [0, -5.0], [-95.0, 3]])
+    head = np.array([[1.0, 0.0], [1.0, 0.0], [0.0, 1.0], [1.0, 0.0], [1.0, 0.0], [1.0, 0.0]])
+    speed = np.array([10.0, 10.0, 10.0, 0.0, 2.0, 10.0])
+    path = start[:, None] + (speed[:, None] * t)[..., None] * head[:, None]  # (A, T, 2)
+    path[1, H:] = path[1, H - 1] + (np.arange(1, F + 1) * 0.1 * 5.0)[:, None] * head[1]
+    data = {
+        "agent_history": path[None, :, :H],
+        "agent_history_valid": np.ones((1, A, H), bool),
+        "target": path[None, :, H:],
+        "target_valid": np.ones((1, A, F), bool),
+        "agent_mask": np.ones((1, A), bool),
+        "agent_type": np.array([[0, 0, 0, 5, 0, 0]]),  # 5: static
+        "lane_coord": np.array([[[5.0, 30.0], [100.0, 50.0]]], np.float32),
+        "lane_mask": np.ones((1, 2), bool),
+        "lane_feat": np.zeros((1, 2, 8), np.float32),
+    }
+    data["lane_feat"][0, :, 4] = 1.0  # both pieces are intersection pieces
+    r = agent_rows(data, lane_radius=100.0)
+    assert len(r["v0"]) == 3 and np.allclose(r["v0"], 10.0)
+    assert r["junction"].tolist() == [False, False, True]
+    assert r["ahead"].tolist() == [False, True, False]
+    assert r["ratio"] == pytest.approx([1.0, 0.5, 1.0], abs=0.02)  # car 1 slows to 5 m/s
+    cells = summarise_agents(r)
+    free = [c for c in cells if c["speed"] == "10-15" and not c["in_reach"] and not c["ahead"]]
+    assert free[0]["count"] == 1 and free[0]["within"] == 1.0
+    text = "\n".join(tables({"splits": {"train": {"agents": cells, **_empty_summary()}}}))
+    assert "| train | 10-15 | no | yes | 1 | 0.50 | 0% | 100% |" in text
+
+
+def _empty_summary() -> dict:
+    from experiments.diagnosis import summarise
+
+    rows = {"ok": np.zeros(1, bool), "class": np.array(["cruise"]), "v0": np.zeros(1)}
+    rows |= {"v1": np.zeros(1), "junction": np.zeros(1, bool), "steady": np.zeros(1, bool)}
+    rows |= {"in_reach": np.zeros(1, bool), "covered": np.zeros(1), "cv_reach": np.zeros(1)}
+    return summarise(rows, False)
 
 
 def test_the_harness_alternates_the_sides_and_takes_the_ratio_of_one_run():
