@@ -137,7 +137,9 @@ def tables(rows: list[dict], cmd: str) -> str:
         lines.append(f"| {lam:g} | " + " | ".join(cells) + f" | {np.mean(beh):.1f} | {min(beh)} |")
     lines += [
         "",
-        "| model | lam fitted on val (scored agents) | behaviour checks at lam = 0 … 0.5 |",
+        "| model | lam fitted on val (scored agents) | behaviour checks at lam = "
+        + " / ".join(f"{lam:g}" for lam in LAMS)
+        + " |",
     ]
     lines.append("|---|---|---|")
     for r in rows:
