@@ -246,7 +246,7 @@ def _caps(count: int, shares: dict[str, float]) -> dict[str, int]:
 def asdict_net(name: str) -> dict:
     n = NETWORKS[name]
     return {
-        "file": f"sumo/tools/game/{n.relpath}",
+        "file": n.file_name(),
         "city": n.city,
         "description": n.description,
         "attribution": n.attribution,
@@ -305,7 +305,8 @@ def main(argv: list[str] | None = None) -> int:
     # no two workers prepare one at the same time
     for split in splits:
         for name in SPLIT_NETWORKS[split]:
-            prepare_network(NETWORKS[name].path(), work / split / "networks" / f"{name}.net.xml")
+            nets = work / split / "networks"
+            prepare_network(NETWORKS[name].source(nets), nets / f"{name}.net.xml")
     pool = (
         ProcessPoolExecutor(
             args.workers,

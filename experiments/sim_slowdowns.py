@@ -144,7 +144,7 @@ def main(argv: list[str] | None = None) -> int:
             net = NETWORKS[name]
             work = Path(tmp) / name
             work.mkdir()
-            prepared = prepare_network(net.path(), work / f"{name}.net.xml")
+            prepared = prepare_network(net.source(work), work / f"{name}.net.xml")
             end = WARMUP / 10 + args.seconds
             routes = make_demand(prepared, work, net.demand, args.seed, end)
             tracks = load_tracks(run_sumo(prepared, routes, work, args.seed, end))

@@ -90,6 +90,37 @@ def test_maps_are_consistent(tiny_sim):
                 assert seg.id in full[s2].predecessors
 
 
+def test_the_generated_quarter_is_built_the_same_with_its_speeds(sumo_available, tmp_path):
+    """The training split's generated network: netgenerate builds it the same way twice
+    (its seed is one of its arguments), main roads (the highest priority) at 50 km/h and
+    the streets at 30 km/h, priority junctions without a signal, and once prepared it
+    reads as lane segments with intersections."""
+    import xml.etree.ElementTree as ET
+
+    from data_prep.sim.catalog import NETWORKS, SPLIT_NETWORKS
+    from data_prep.sim.network import read_network
+    from data_prep.sim.traffic import prepare_network
+
+    net = NETWORKS["tempo30_quarter"]
+    assert "tempo30_quarter" in SPLIT_NETWORKS["train"]
+    assert all("tempo30_quarter" not in SPLIT_NETWORKS[s] for s in ("val", "test"))
+    a, b = net.source(tmp_path / "a"), net.source(tmp_path / "b")
+    assert a.read_bytes() == b.read_bytes() and net.source(tmp_path / "a") == a
+    root = ET.parse(a).getroot()
+    speeds = {}
+    for edge in root.iter("edge"):
+        if edge.get("function") is None:  # a road, not a junction, crossing or walkway
+            for lane in edge.iter("lane"):
+                speeds.setdefault(int(edge.get("priority")), set()).add(lane.get("speed"))
+    assert speeds[3] == {"13.89"} and speeds[1] == speeds[2] == {"8.33"}
+    kinds = {j.get("type") for j in root.iter("junction")} - {"internal", "dead_end"}
+    assert kinds == {"priority"}
+    lmap = read_network(prepare_network(a, tmp_path / "quarter.net.xml")).lane_map
+    inter = [s.is_intersection for s in lmap.lane_segments.values()]
+    assert any(inter) and not all(inter)
+    assert net.file_name().startswith("netgenerate --rand")
+
+
 def test_boundaries_are_offset_by_half_the_width():
     line = np.array([[0.0, 0.0], [10.0, 0.0], [20.0, 0.0]])
     np.testing.assert_allclose(offset_polyline(line, 1.6)[:, 1], 1.6)

@@ -30,7 +30,8 @@ def simulate(
 ) -> RunResult:
     """Simulate ``sim_seconds`` (after the warm-up) on ``network`` with ``seed``."""
     net = NETWORKS[network]
-    prepared = prepare_network(net.path(), work_root / "networks" / f"{network}.net.xml")
+    nets = work_root / "networks"
+    prepared = prepare_network(net.source(nets), nets / f"{network}.net.xml")
     work = work_root / f"{network}-{seed}"
     if work.exists():
         shutil.rmtree(work)

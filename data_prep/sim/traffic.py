@@ -187,7 +187,7 @@ def sumo_version() -> str:
 TOOL_ENV = {"PYTHONHASHSEED": "0"}
 
 
-def _run(cmd: list[str], log: Path) -> None:
+def run_tool(cmd: list[str], log: Path) -> None:
     env = {**os.environ, **TOOL_ENV}
     with open(log, "ab") as fh:
         res = subprocess.run(cmd, stdout=fh, stderr=subprocess.STDOUT, check=False, env=env)
@@ -206,7 +206,7 @@ def prepare_network(src: Path, out: Path) -> Path:
     out.parent.mkdir(parents=True, exist_ok=True)
     with atomic_path(out) as tmp:
         tmp_net = tmp.with_suffix(".net.xml")
-        _run(
+        run_tool(
             [
                 str(home / "bin" / "netconvert"),
                 "-s",
@@ -300,7 +300,7 @@ def make_demand(net: Path, work: Path, demand: Demand, seed: int, end: float) ->
             vclass = "passenger" if name == MOTORIZED else AGENT_CLASSES[name].vclass
             cmd += ["--vclass", vclass, "--trip-attributes", f'type="{name}" departLane="best"']
         cmd += ["--additional-file", str(vtypes)]
-        _run(cmd, work / "demand.log")
+        run_tool(cmd, work / "demand.log")
         if out.exists():
             # the route file repeats the vTypes; sumo loads them once from vtypes.add.xml
             out.write_text(re.sub(r"\s*<vType(Distribution)?[^>]*/>", "", out.read_text()))
@@ -347,7 +347,7 @@ def run_sumo(net: Path, routes: list[Path], work: Path, seed: int, end: float) -
         "--no-warnings",
         "true",
     ]
-    _run(cmd, work / "sumo.log")
+    run_tool(cmd, work / "sumo.log")
     return fcd
 
 
