@@ -32,7 +32,7 @@ from tqdm import tqdm
 
 from data_prep import sim as sim_package
 from data_prep.pool import exit_with_parent, worker_context
-from data_prep.sim.catalog import NETWORKS, SPLIT_NETWORKS, SPLIT_SEED_BASE
+from data_prep.sim.catalog import MIXES, NETWORKS, SPLIT_SEED_BASE
 from data_prep.sim.run import RunResult, simulate
 from data_prep.sim.scenarios import WindowConfig
 from data_prep.sim.traffic import prepare_network, sumo_version
@@ -103,13 +103,14 @@ def make_split(
     seed: int,
     pool: ProcessPoolExecutor | None,
     warmup: float = WindowConfig().warmup_s,
+    mix: str = "default",
 ) -> dict:
     """Write ``count`` scenarios of ``split`` under ``out/split``; return its manifest.
     Long: the runs, their quotas, resume and the manifest are one transaction."""
     split_dir = out / split
     runs_dir = split_dir / ".runs"
     runs_dir.mkdir(parents=True, exist_ok=True)
-    shares = SPLIT_NETWORKS[split]
+    shares = MIXES[mix][split]
     nets = tuple(shares)
     caps = _caps(count, shares)
     per_net = dict.fromkeys(nets, 0)
@@ -220,6 +221,7 @@ def make_split(
         "count": written,
         "requested": count,
         "networks": {n: asdict_net(n) for n in nets},
+        "mix": mix,
         "network_shares": shares,
         "scenarios_per_network": per_net,
         "runs": runs,
@@ -295,6 +297,12 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument("--workers", type=int, default=2, help="parallel SUMO runs (2)")
     ap.add_argument("--seed", type=int, default=0, help="dataset seed (0)")
+    ap.add_argument(
+        "--mix",
+        default="default",
+        choices=list(MIXES),
+        help="the networks of each split (data_prep/sim/catalog.py: MIXES; default)",
+    )
     args = ap.parse_args(argv)
 
     out = args.out
@@ -304,7 +312,7 @@ def main(argv: list[str] | None = None) -> int:
     # each split's networks once, here, where its runs read them (``simulate``), so that
     # no two workers prepare one at the same time
     for split in splits:
-        for name in SPLIT_NETWORKS[split]:
+        for name in MIXES[args.mix][split]:
             nets = work / split / "networks"
             prepare_network(NETWORKS[name].source(nets), nets / f"{name}.net.xml")
     pool = (
@@ -329,6 +337,7 @@ def main(argv: list[str] | None = None) -> int:
                 args.seed,
                 pool,
                 args.warmup_seconds,
+                args.mix,
             )
             manifest["seconds"] = round(time.time() - t0, 1)
             write_json_atomic(out / split / "manifest.json", manifest)

@@ -8,7 +8,12 @@ Every (row, seed) is its own run directory under ``--runs``; a finished run (its
 JSONs exist) is not trained again and an interrupted one resumes, so the table can be
 built up over several interrupted runs. Rows are named configurations (``ROWS``): each
 adds one change to the row before it, which is what makes the table a before/after
-record.
+record. A row of ``DATA_ROWS`` is the default recipe on another training split, the
+simulator's mix of that name; its val and test are the default's scenes:
+
+    make data DATA=data/sim_free SIM_ARGS="--mix free_roads"
+    make preprocess DATA=data/sim_free PROC=data/processed_free
+    python -m experiments.quality --rows free_roads --data data/processed_free/tiny
 """
 
 from __future__ import annotations
@@ -77,8 +82,8 @@ STEPS: list[tuple[str, str, str] | tuple[str, str, str, str]] = [
     (
         "free_roads",
         "",
-        "kinematic trained on the training split with the generated quarter of"
-        " free-flowing streets (a fifth of it; val and test unchanged)",
+        "kinematic trained on the mix free_roads: a fifth of the training split from a"
+        " generated quarter of free-flowing streets (val and test the same scenes)",
         "kinematic",
     ),
     (
@@ -109,6 +114,9 @@ STEPS: list[tuple[str, str, str] | tuple[str, str, str, str]] = [
     ),
 ]
 DEFAULT_ROW = "kinematic"  # the default recipe: what `make train` trains
+# rows of the default recipe trained on another mix of the simulator (``simulate --mix``,
+# ``data_prep/sim/catalog.py``: MIXES): row -> mix
+DATA_ROWS = {"free_roads": "free_roads"}
 PAPER = [  # every default the rows below change, set back to the paper's
     "model.decoder=paper",
     "model.local_motion=false",
@@ -351,9 +359,10 @@ def main(argv: list[str] | None = None) -> int:
         "probability; top_mode builds on road (smooth_paths measured worse); lane_goals "
         "and road_all each build on top_mode, lane_candidates on lane_goals, kinematic on "
         "lane_candidates, worlds on kinematic, worlds_marginal on worlds, worlds_collision on "
-        "worlds_marginal; free_roads is kinematic trained on another training split (the "
-        "simulator's mix with the generated quarter, `data_prep/sim/catalog.py`), every "
-        "other row on the mix before it. The default "
+        "worlds_marginal; free_roads is the default recipe trained on the simulator's "
+        "mix `free_roads` (`data_prep/sim/catalog.py`: a fifth of the training split from "
+        "a generated quarter of free-flowing streets; val and test the same scenes as every "
+        "other row's). The default "
         f"recipe (what `make train` trains): {DEFAULT_ROW}; {STANDARD_ROW} is the standard "
         "recipe (`make standard`: the standard preset, the default recipe at d=64, 3 GCM "
         "layers and 24 epochs). The @1 columns of "

@@ -27,16 +27,20 @@ def test_every_sweep_variant_is_a_valid_configuration():
 def test_the_quality_tables_default_row_is_what_make_train_trains():
     """The row the quality table calls the default recipe is the tiny preset as shipped:
     changing a default without the table (or the table without the default) fails here."""
-    from experiments.quality import DEFAULT_ROW, ROWS, STANDARD_ROW
+    from data_prep.sim.catalog import MIXES
+    from experiments.quality import DATA_ROWS, DEFAULT_ROW, ROWS, STANDARD_ROW
     from hgcrn_jax.config import override
     from hgcrn_jax.configs import preset
 
     base, extra, _ = ROWS[DEFAULT_ROW]
     assert override(preset(base), extra) == preset("tiny")
-    # and every other row differs from it in something
+    # and every other row differs from it in something: its configuration, or (a row of
+    # the same recipe) the simulator's mix it trains on
     for name, (b, e, _) in ROWS.items():
-        if name != DEFAULT_ROW:
+        if name != DEFAULT_ROW and name not in DATA_ROWS:
             assert override(preset(b), e) != preset("tiny"), name
+    for name, mix in DATA_ROWS.items():
+        assert ROWS[name][:2] == ROWS[DEFAULT_ROW][:2] and mix in MIXES and mix != "default"
     # the standard row is what `make standard` trains (--preset standard, no overrides):
     # the tiny default, only larger, as its description says
     base, extra, text = ROWS[STANDARD_ROW]

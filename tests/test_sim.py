@@ -91,19 +91,21 @@ def test_maps_are_consistent(tiny_sim):
 
 
 def test_the_generated_quarter_is_built_the_same_with_its_speeds(sumo_available, tmp_path):
-    """The training split's generated network: netgenerate builds it the same way twice
+    """The free_roads mix's generated network: netgenerate builds it the same way twice
     (its seed is one of its arguments), main roads (the highest priority) at 50 km/h and
     the streets at 30 km/h, priority junctions without a signal, and once prepared it
     reads as lane segments with intersections."""
     import xml.etree.ElementTree as ET
 
-    from data_prep.sim.catalog import NETWORKS, SPLIT_NETWORKS
+    from data_prep.sim.catalog import MIXES, NETWORKS
     from data_prep.sim.network import read_network
     from data_prep.sim.traffic import prepare_network
 
     net = NETWORKS["tempo30_quarter"]
-    assert "tempo30_quarter" in SPLIT_NETWORKS["train"]
-    assert all("tempo30_quarter" not in SPLIT_NETWORKS[s] for s in ("val", "test"))
+    assert all("tempo30_quarter" not in m for m in MIXES["default"].values())
+    free = MIXES["free_roads"]
+    assert "tempo30_quarter" in free["train"] and sum(free["train"].values()) == 1.0
+    assert all(free[s] == MIXES["default"][s] for s in ("val", "test"))  # the same scenes
     a, b = net.source(tmp_path / "a"), net.source(tmp_path / "b")
     assert a.read_bytes() == b.read_bytes() and net.source(tmp_path / "a") == a
     root = ET.parse(a).getroot()
@@ -171,7 +173,7 @@ def test_split_resumes_without_simulating_again(tiny_sim, tmp_path, monkeypatch)
         return res
 
     monkeypatch.setattr(job, "simulate", fake_simulate)
-    monkeypatch.setitem(job.SPLIT_NETWORKS, "test", {"braunschweig": 1.0})
+    monkeypatch.setitem(job.MIXES["default"], "test", {"braunschweig": 1.0})
     n = min(3, len(res.scenarios))
     m1 = job.make_split("test", n, tmp_path, tmp_path / "work", 33.0, 1, 0, None)
     assert m1["count"] == n and len(calls) == 1
@@ -195,7 +197,7 @@ def test_a_rerun_with_other_settings_simulates_again_and_keeps_only_its_scenes(
         return res
 
     monkeypatch.setattr(job, "simulate", fake_simulate)
-    monkeypatch.setitem(job.SPLIT_NETWORKS, "test", {"braunschweig": 1.0})
+    monkeypatch.setitem(job.MIXES["default"], "test", {"braunschweig": 1.0})
     n = min(3, len(res.scenarios))
     assert n >= 2, "the tiny simulation has too few scenarios for this test"
     work = tmp_path / "work"
@@ -256,7 +258,7 @@ def test_runs_of_one_batch_write_in_the_workers_and_the_split_takes_a_prefix(
         return RunResult(network, seed, scenes(seed, *plan[seed]), {"agents": 1})
 
     monkeypatch.setattr(job, "simulate", fake_simulate)
-    monkeypatch.setitem(job.SPLIT_NETWORKS, "test", {"braunschweig": 1.0})
+    monkeypatch.setitem(job.MIXES["default"], "test", {"braunschweig": 1.0})
     m = job.make_split("test", 3, tmp_path, tmp_path / "work", 33.0, 2, 0, None)
     assert calls == [base, base + 1, base + 2], "the second batch holds two runs"
     dirs = sorted(d.name for d in av2.list_scenario_dirs(tmp_path / "test"))
@@ -280,7 +282,7 @@ def test_failed_run_is_skipped_and_listed(tmp_path, monkeypatch):
     monkeypatch.setattr(job, "simulate", broken)
     monkeypatch.setattr(job, "sumo_version", lambda: "test")
     with pytest.MonkeyPatch.context() as mp:
-        mp.setitem(job.SPLIT_NETWORKS, "test", {"braunschweig": 1.0})
+        mp.setitem(job.MIXES["default"], "test", {"braunschweig": 1.0})
         m = job.make_split("test", 2, tmp_path, tmp_path / "work", 33.0, 1, 0, None)
     assert m["count"] == 0
     assert m["skipped"] and "sumo failed" in m["skipped"][0]["reason"]

@@ -211,18 +211,29 @@ NETWORKS: dict[str, RoadNetwork] = {
 
 # The test split's city is never seen in train/val: generalisation to a new city. Each
 # network's share of its split: mostly urban junctions (AV2's cities are urban; its
-# focal agents drive at 6 m/s in the median), some motorway, and in training a fifth of
-# free-flowing streets (the generated quarter): without it a steady car at 5-10 m/s with
-# neither a junction nor another car ahead is nearly absent from the training split, and
-# a model learns that such cars brake (experiments/results/diagnosis.md).
+# focal agents drive at 6 m/s in the median), some motorway.
 SPLIT_NETWORKS: dict[str, dict[str, float]] = {
-    "train": {
-        "berlin_adlershof": 0.4,
-        "ingolstadt": 0.25,
-        "berlin_a10": 0.15,
-        "tempo30_quarter": 0.2,
-    },
+    "train": {"berlin_adlershof": 0.5, "ingolstadt": 0.3, "berlin_a10": 0.2},
     "val": {"berlin_adlershof": 0.5, "ingolstadt": 0.3, "berlin_a10": 0.2},
     "test": {"braunschweig": 0.7, "braunschweig_fokr": 0.3},
+}
+# The mixes ``simulate --mix`` makes: ``default`` is SPLIT_NETWORKS (what ``make data``
+# makes); ``free_roads`` trains on a fifth of the generated quarter's free-flowing streets
+# as well (val and test as the default's: the same scenes), the training split of the
+# quality table's row free_roads. A steady car at 5-10 m/s with neither a junction nor
+# another car ahead is nearly absent from the default training split
+# (experiments/results/diagnosis.md); with the quarter it is not, but over three seeds
+# the behaviour suite and val measured no better (experiments/results/quality.md).
+MIXES: dict[str, dict[str, dict[str, float]]] = {
+    "default": SPLIT_NETWORKS,
+    "free_roads": {
+        **SPLIT_NETWORKS,
+        "train": {
+            "berlin_adlershof": 0.4,
+            "ingolstadt": 0.25,
+            "berlin_a10": 0.15,
+            "tempo30_quarter": 0.2,
+        },
+    },
 }
 SPLIT_SEED_BASE = {"train": 1000, "val": 2000, "test": 3000}
