@@ -139,8 +139,8 @@ def agent_rows(
     its last 0.5 s of motion), where the lane crop reaches ``JUNCTION_M`` ahead of it:
     its speed now, whether an intersection lane piece is in reach (``junction_in_reach``
     in its frame, the reach cut at the crop's edge), whether another agent is ahead of it
-    in its lane within that reach
-    (within ``LANE_HALF`` of its heading), and the distance the truth covers."""
+    in its lane (within ``LANE_HALF`` of its heading) within that reach, and the distance
+    the truth covers."""
     hist, hv = data["agent_history"], data["agent_history_valid"]  # (S, A, H, 2), (S, A, H)
     fut = data["target"]
     back = STEADY_BACK + SPEED_WINDOW
