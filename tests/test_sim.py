@@ -104,7 +104,8 @@ def test_the_generated_quarter_is_built_the_same_with_its_speeds(sumo_available,
     net = NETWORKS["tempo30_quarter"]
     assert all("tempo30_quarter" not in m for m in MIXES["default"].values())
     free = MIXES["free_roads"]
-    assert "tempo30_quarter" in free["train"] and sum(free["train"].values()) == 1.0
+    assert "tempo30_quarter" in free["train"]
+    assert sum(free["train"].values()) == pytest.approx(1.0)
     assert all(free[s] == MIXES["default"][s] for s in ("val", "test"))  # the same scenes
     a, b = net.source(tmp_path / "a"), net.source(tmp_path / "b")
     assert a.read_bytes() == b.read_bytes() and net.source(tmp_path / "a") == a
