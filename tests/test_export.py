@@ -215,8 +215,9 @@ def _npz(**arrays) -> bytes:
     return buf.getvalue()
 
 
-def _refused(art, match: str) -> str:
-    with pytest.raises(CorruptFileError, match=match) as info:
+def _refusal(art) -> str:
+    """The one-line error (naming the file) that loading ``art`` is refused with."""
+    with pytest.raises(CorruptFileError) as info:
         load_artifact(art)
     msg = str(info.value)
     assert msg.startswith(f"{art}: ") and "\n" not in msg, msg
@@ -246,16 +247,18 @@ def test_flipped_bytes_inside_the_artifact_are_a_corrupt_file(toy_artifact, tmp_
         data[i] ^= 0xFF
     flipped = tmp_path / "flipped.hgcrn"
     flipped.write_bytes(bytes(data))
-    _refused(flipped, "not a forecasting artifact")
+    assert re.search("not a forecasting artifact", _refusal(flipped))
     # a member changed in a way the zip's CRC cannot see: its sha256 no longer matches
     other = _npz(**{"params/w": np.full(3, 2.0, np.float32), "params/b": np.zeros((2, 2))})
     changed = _rewrite(
         toy_artifact, tmp_path / "changed.hgcrn", {"params.npz": other}, checksums=False
     )
-    _refused(changed, "params.npz is damaged: its sha256 is not the one artifact.json records")
+    assert re.search(
+        "params.npz is damaged: its sha256 is not the one artifact.json records", _refusal(changed)
+    )
     info = {"checksums": None}
     bare = _rewrite(toy_artifact, tmp_path / "bare.hgcrn", {}, info=info, checksums=False)
-    _refused(bare, "artifact.json records no checksums")
+    assert re.search("artifact.json records no checksums", _refusal(bare))
 
 
 @pytest.mark.parametrize(
@@ -274,7 +277,10 @@ def test_flipped_bytes_inside_the_artifact_are_a_corrupt_file(toy_artifact, tmp_
 )
 def test_temperatures_must_be_finite_and_positive(toy_artifact, tmp_path, key, value):
     bad = _rewrite(toy_artifact, tmp_path / "t.hgcrn", {}, info={key: value})
-    _refused(bad, f"artifact.json: {key} {re.escape(repr(value))} is not a finite number above 0")
+    assert re.search(
+        f"artifact.json: {key} {re.escape(repr(value))} is not a finite number above 0",
+        _refusal(bad),
+    )
 
 
 def test_parameters_that_do_not_fit_the_programs_are_refused_at_load(toy_artifact, tmp_path):
@@ -298,21 +304,21 @@ def test_parameters_that_do_not_fit_the_programs_are_refused_at_load(toy_artifac
     ]
     for arrays, match in cases:
         bad = _rewrite(toy_artifact, tmp_path / "p.hgcrn", {"params.npz": _npz(**arrays)})
-        _refused(bad, match)
+        assert re.search(match, _refusal(bad))
 
 
 def test_a_configuration_the_programs_do_not_take_is_refused_at_load(toy_artifact, tmp_path):
     cfg = json.loads(_members(toy_artifact)["config.json"])
     cfg["graph"]["max_agents"] += 1  # the program takes the exported agent slots
     bad = _rewrite(toy_artifact, tmp_path / "c.hgcrn", {"config.json": json.dumps(cfg).encode()})
-    _refused(
-        bad,
+    assert re.search(
         r"config.json: agent_category of the inputs its graph settings build is int8\(1, 49\), "
         r"forecast_0.stablehlo takes int8\(1, 48\)",
+        _refusal(bad),
     )
     cfg["graph"]["max_agents"] = -5
     bad = _rewrite(toy_artifact, tmp_path / "c.hgcrn", {"config.json": json.dumps(cfg).encode()})
-    _refused(bad, r"graph.max_agents=-5 must be >= 1")
+    assert re.search(r"graph.max_agents=-5 must be >= 1", _refusal(bad))
 
 
 def test_an_artifact_of_the_version_before_checksums_still_loads(toy_artifact, tmp_path):
