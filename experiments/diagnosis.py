@@ -334,6 +334,15 @@ def summarise(rows: dict[str, np.ndarray], with_forecasts: bool) -> dict:
     return out
 
 
+def _against_cv(ratio: np.ndarray) -> dict:
+    """Distances covered over constant velocity's (n,): the median and the share within
+    the behaviour suite's free-road tolerance."""
+    return {
+        "ratio_median": float(np.median(ratio)) if len(ratio) else None,
+        "within": _mean(np.abs(ratio - 1.0) <= WITHIN),
+    }
+
+
 def summarise_agents(r: dict[str, np.ndarray]) -> list[dict]:
     """``agent_rows`` by speed now, junction in reach and an agent ahead: how far they
     went against constant velocity and how often they braked."""
@@ -350,8 +359,7 @@ def summarise_agents(r: dict[str, np.ndarray]) -> list[dict]:
                         "in_reach": j,
                         "ahead": a,
                         "count": int(m.sum()),
-                        "ratio_median": float(np.median(r["ratio"][m])) if m.any() else None,
-                        "within": _mean(np.abs(r["ratio"][m] - 1.0) <= WITHIN),
+                        **_against_cv(r["ratio"][m]),
                         "really_brake": _mean(r["v1"][m] <= r["v0"][m] - SPEED_CHANGE),
                     }
                 )
@@ -368,16 +376,14 @@ def steady_cell(r: dict[str, np.ndarray], m: np.ndarray, with_forecasts: bool) -
         "count": int(m.sum()),
         "really_brake": _mean(r["v1"][m] <= r["v0"][m] - SPEED_CHANGE),
         "really_stop": _mean(r["v1"][m] < STOP_SPEED),
-        "ratio_median": float(np.median(ratio)) if m.any() else None,
-        "within": _mean(np.abs(ratio - 1.0) <= WITHIN),
+        **_against_cv(ratio),
     }
     if with_forecasts:
         top = r["top_covered"][m] / cv
         out |= {
             "brake_mass": _mean(r["brake_mass"][m]),
             "top_brakes": _mean(r["top_brakes"][m]),
-            "top_ratio_median": float(np.median(top)) if m.any() else None,
-            "top_within": _mean(np.abs(top - 1.0) <= WITHIN),
+            **{f"top_{k}": v for k, v in _against_cv(top).items()},
             "fde1": _mean(r["fde1"][m]),
             "cv_fde": _mean(r["cv_fde"][m]),
         }
