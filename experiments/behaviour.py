@@ -21,7 +21,7 @@ from dataclasses import asdict, replace
 from pathlib import Path
 
 from experiments.harness import add_shared, parser, write_results
-from experiments.quality import DEFAULT_ROW
+from experiments.quality import DEFAULT_ROW, row_config, run_folder
 from hgcrn_jax import behaviour as bh
 from hgcrn_jax.checkpoints import quiet_checkpoint_logs
 from hgcrn_jax.errors import UserError
@@ -29,23 +29,41 @@ from hgcrn_jax.errors import UserError
 REFERENCE = "constant velocity (reference)"
 SHIPPED = "shipped standard"
 UNFOLLOWED = "model.follow=none"
-DEFAULT_RUNS = tuple(Path("runs/quality") / f"{DEFAULT_ROW}-s{s}" for s in (0, 1, 2))
+LEARNT = "model.top_mode=expected_error"
+DEFAULT_RUNS = tuple(run_folder(Path("runs/quality"), DEFAULT_ROW, s) for s in (0, 1, 2))
+# the default recipe's ranking (its run folders may hold another: quality.SCORED_ON)
+DEFAULT_TOP_MODE = row_config(DEFAULT_ROW, 0).model.top_mode
 
 
 def forecasters(
-    runs: list[Path], shipped: bool, unfollowed: bool = False
+    runs: list[Path],
+    shipped: bool,
+    unfollowed: bool = False,
+    learnt: bool = False,
+    top_mode: dict[Path, str] | None = None,
 ) -> list[tuple[str, object]]:
-    """(label, forecast(scenario, lane_map)) of constant velocity and each model (and with
-    ``unfollowed`` each model again with ``model.follow=none``: the constraint's before)."""
+    """(label, forecast(scenario, lane_map)) of constant velocity and each model, ranked by
+    ``top_mode[run]`` where given (its own ``model.top_mode`` elsewhere); with
+    ``unfollowed`` each model again with ``model.follow=none`` (the constraint's before),
+    with ``learnt`` again with ``model.top_mode=expected_error`` (the anchor's before)."""
     from hgcrn_jax.api import Forecaster
 
+    how = top_mode or {}
     out = [(REFERENCE, bh.constant_velocity_forecasts)]
     named = ([(SHIPPED, Forecaster.pretrained)] if shipped else []) + [
-        (str(r), lambda follow=None, r=r: Forecaster.from_run(r, follow=follow)) for r in runs
+        (
+            str(r),
+            lambda follow=None, top=how.get(r), r=r: Forecaster.from_run(
+                r, follow=follow, top_mode=top
+            ),
+        )
+        for r in runs
     ]
     models = [(label, make()) for label, make in named]
     if unfollowed:
         models += [(f"{label}, {UNFOLLOWED}", make(follow="none")) for label, make in named]
+    if learnt:
+        models += [(f"{label}, {LEARNT}", make(top="expected_error")) for label, make in named]
     for label, fc in models:
         out.append((label, lambda s, m, fc=fc: fc.forecast_scenario(s, m, all_agents=True)))
     return out
@@ -118,6 +136,12 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument("--no-shipped", action="store_true", help="leave out the shipped model")
     ap.add_argument(
+        "--learnt-rank",
+        action="store_true",
+        help="also measure each model with model.top_mode=expected_error (the top mode by "
+        "the learnt scores alone): the kinematic anchor's before/after in one table",
+    )
+    ap.add_argument(
         "--without-follow",
         action="store_true",
         help="also measure each model with model.follow=none (no mode held behind its "
@@ -134,6 +158,8 @@ def main(argv: list[str] | None = None) -> int:
     )
     args = ap.parse_args(argv)
     runs = [r for r in DEFAULT_RUNS if r.is_dir()] if args.runs is None else args.runs
+    # the default recipe's runs ranked as its row says, whoever names them
+    top_mode = {r: DEFAULT_TOP_MODE for r in runs if r in DEFAULT_RUNS}
     cases = bh.suite()
     try:
         if args.scenes is not None:
@@ -141,7 +167,9 @@ def main(argv: list[str] | None = None) -> int:
 
             for c in cases:
                 av2.write_scenario_dir(c.scenario, c.lane_map, args.scenes)
-        models = forecasters(runs, not args.no_shipped, args.without_follow)
+        models = forecasters(
+            runs, not args.no_shipped, args.without_follow, args.learnt_rank, top_mode
+        )
         rows = []
         for label, forecast in models:
             for case in cases:
@@ -164,6 +192,7 @@ def main(argv: list[str] | None = None) -> int:
         "`python -m experiments.behaviour"
         + (" --no-shipped" if args.no_shipped else "")
         + (" --without-follow" if args.without_follow else "")
+        + (" --learnt-rank" if args.learnt_rank else "")
         + (" --runs " + " ".join(map(str, runs)) if runs else "")
         + "` (`make behaviour`). The scenes and checks are `hgcrn_jax.behaviour` "
         "(its docstring says how each is built): AV2 scenarios at 10 Hz, 50 steps observed "
@@ -172,7 +201,10 @@ def main(argv: list[str] | None = None) -> int:
         "track (`Forecaster.forecast_scenario(..., all_agents=True)`); the top mode is the "
         "most probable after the model's own ranking (`model.top_mode`); each road user's "
         "modes are held behind the car ahead in its lane as the model's `model.follow` says "
-        f"(`hgcrn_jax.model.follow`; rows marked {UNFOLLOWED}: the same model without it). "
+        f"(`hgcrn_jax.model.follow`; rows marked {UNFOLLOWED}: the same model without it; "
+        f"rows marked {LEARNT}: the same model, its top mode by the learnt scores alone, "
+        "without the kinematic anchor of `hgcrn_jax.anchor`). The default recipe's runs "
+        f"are ranked as its row says (model.top_mode={DEFAULT_TOP_MODE}). "
         "The leader case's check reads the leader's "
         "constant-velocity path from its history, not the model's. Constant velocity (one "
         "mode, the last observed velocity held) is the reference: it passes the steady cases "

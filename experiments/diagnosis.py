@@ -34,6 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from experiments.harness import Arg, add_shared, parser, write_results
+from hgcrn_jax.anchor import anchor_for
 from hgcrn_jax.checkpoints import quiet_checkpoint_logs
 from hgcrn_jax.cli import add_run_dir_arg
 from hgcrn_jax.errors import InputError, UserError
@@ -220,8 +221,11 @@ def forecast_rows(model, data: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     traj = traj[:, 0]
     cfg = model.cfg
     raw = probabilities(traj, scores[:, 0], model.temperature, "probability")
+    how = cfg.model.top_mode
+    anchor = anchor_for(how, data, traj.shape[-2])
+    anchor = None if anchor is None else anchor.take((slice(None), 0))
     ranked = probabilities(
-        traj, scores[:, 0], model.temperature, cfg.model.top_mode, model.top_mode_temperature
+        traj, scores[:, 0], model.temperature, how, model.top_mode_temperature, anchor
     )
     v_mode = final_speed(traj)  # (S, K)
     stops = v_mode < STOP_SPEED

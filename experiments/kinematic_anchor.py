@@ -1,16 +1,19 @@
-"""Can the ranking alone undo the braking prior? The top mode's risk with the agent's own
-kinematics as a pseudo-observation: the mode of least
+"""Where the braking prior is undone: the top mode ranked with the agent's own
+kinematics, on the same networks. Rankings (``RANKINGS``), each choosing among the same
+six modes, so every K = 6 metric is unchanged:
 
-    (1 - lam) * sum_j w_j |end_k - end_j| + lam * |end_k - end_ca|
+- ``expected_error``: the learnt ranking alone, argmin_k sum_j w_j |end_k - end_j|,
+  w = softmax(scores / T_top) (``prediction.endpoint_risk``);
+- ``blend 0.2``: for every agent, (1 - lam) x that risk + lam x |end_k - end_ca|, end_ca
+  the endpoint of its constant-acceleration path (``anchor.kinematic_ends``: held at rest
+  once a braking agent stops);
+- ``kinematic`` (``model.top_mode=kinematic``): the learnt ranking, except that a road
+  user with no junction and no other agent ahead within its reach (``anchor.unhindered``)
+  gets the mode nearest end_ca;
+- ``kinematic, junctions ignored``: the same with only agents ahead counted.
 
-is ranked first, where w = softmax(scores / T_top) (``prediction.endpoint_risk``, what
-``model.top_mode=expected_error`` minimises, lam = 0) and end_ca is the endpoint of the
-agent's constant-acceleration path (``model.follow.kinematic_paths``, the kinematic
-decoder's prior: held at rest once a braking agent stops). For each model: minFDE@1 of the
-focal and of every scored agent on val and test at each lam, lam fitted on val's scored
-agents as T_top is, and the behaviour suite's checks (``hgcrn_jax.behaviour``) at each lam.
-If lam > 0 passed the suite at no cost on val, the ranking would be the place for a fix;
-the table says what it costs.
+For each model: minFDE@1 of the focal and of every scored agent on val and test, the
+share of them free, and the behaviour suite's checks (``hgcrn_jax.behaviour``).
 
     python -m experiments.kinematic_anchor --run-dir src/hgcrn_jax/pretrained/standard \\
         runs/quality/kinematic-s0 runs/quality/kinematic-s1 runs/quality/kinematic-s2
@@ -27,69 +30,84 @@ import numpy as np
 
 from experiments.harness import Arg, add_shared, parser, write_results
 from hgcrn_jax import behaviour as bh
+from hgcrn_jax.anchor import Anchor, kinematic_ends, unhindered
 from hgcrn_jax.checkpoints import quiet_checkpoint_logs
 from hgcrn_jax.errors import UserError
-from hgcrn_jax.prediction import endpoint_risk, predict_split, put_first, softmax
+from hgcrn_jax.prediction import endpoint_risk, predict_split, probabilities, put_first, softmax
 from hgcrn_jax.scoring import eligible, load_data
 
-LAMS = (0.0, 0.05, 0.1, 0.2, 0.3, 0.5)
+BLEND = 0.2  # the blend of the table before (lam = 0.2: 24/24 for two of four models)
+RANKINGS = ("expected_error", f"blend {BLEND:g}", "kinematic", "kinematic, junctions ignored")
 
 
-def anchored_probs(
-    traj: np.ndarray, scores: np.ndarray, kin_end: np.ndarray, model, lam: float
+def ranked_probs(
+    traj: np.ndarray, scores: np.ndarray, anchors: dict[str, Anchor], model, how: str
 ) -> np.ndarray:
-    """traj (..., K, F, 2), raw scores (..., K), kin_end (..., 2) -> the model's
-    probabilities with the top mode of the anchored risk first."""
-    probs = softmax(scores / model.temperature)
-    top_t = model.top_mode_temperature or model.temperature
-    risk = endpoint_risk(traj, softmax(scores / top_t))
-    off = np.linalg.norm(traj[..., -1, :] - kin_end[..., None, :], axis=-1)  # (..., K)
-    return put_first(probs, (1.0 - lam) * risk + lam * off)
+    """traj (..., K, F, 2), raw scores (..., K), the anchors (..., as traj) with and
+    without junctions -> the model's probabilities with the top mode of ``how`` first
+    (the library's ``prediction.probabilities`` but for the blend)."""
+    t, top_t = model.temperature, model.top_mode_temperature
+    if how == "expected_error":
+        return probabilities(traj, scores, t, how, top_t)
+    if how == "kinematic":
+        return probabilities(traj, scores, t, how, top_t, anchors["junctions"])
+    if how == "kinematic, junctions ignored":
+        return probabilities(traj, scores, t, "kinematic", top_t, anchors["agents"])
+    risk = endpoint_risk(traj, softmax(scores / (top_t or t)))
+    off = np.linalg.norm(traj[..., -1, :] - anchors["agents"].end[..., None, :], axis=-1)
+    return put_first(softmax(scores / t), (1.0 - BLEND) * risk + BLEND * off)
 
 
-def kinematic_ends(data: dict[str, np.ndarray], num_future: int) -> np.ndarray:
-    """(S, A, 2) scenario frame: each agent's constant-acceleration endpoint."""
-    from hgcrn_jax.model.follow import kinematic_paths
+def anchors_of(data: dict[str, np.ndarray], num_future: int) -> dict[str, Anchor]:
+    """The kinematic anchors (S, A) of some scenes: free of junctions and agents ahead,
+    and free of agents ahead only."""
+    end = kinematic_ends(data, num_future)
+    return {
+        "junctions": Anchor(end, unhindered(data, num_future)),
+        "agents": Anchor(end, unhindered(data, num_future, junctions=False)),
+    }
 
-    return np.asarray(kinematic_paths(data, num_future))[..., -1, :]
 
-
-def split_errors(model, data: dict[str, np.ndarray]) -> dict[str, list[float]]:
-    """minFDE@1 of the focal and of the scored agents at each of ``LAMS``."""
+def split_errors(model, data: dict[str, np.ndarray]) -> dict[str, dict]:
+    """minFDE@1 of the focal and of the scored agents under each of ``RANKINGS``, and the
+    share of them free (with junctions counted, and not)."""
     traj, scores = predict_split(model.predict, model.params, data, model.budgets)
     d = {k: v[: len(traj)] for k, v in data.items()}
-    kin = kinematic_ends(d, traj.shape[-2])
+    anchors = anchors_of(d, traj.shape[-2])
     gt = d["target"][..., -1, :]
     out = {}
     for name, mask in zip(("focal", "scored"), eligible(d)):
-        tr, q, k, g = traj[mask], scores[mask], kin[mask], gt[mask]
-        errs = []
-        for lam in LAMS:
-            top = anchored_probs(tr, q, k, model, lam).argmax(-1)
+        tr, q, g = traj[mask], scores[mask], gt[mask]
+        mine = {k: a.take(mask) for k, a in anchors.items()}
+        errs = {}
+        for how in RANKINGS:
+            top = ranked_probs(tr, q, mine, model, how).argmax(-1)
             end = np.take_along_axis(tr[:, :, -1], top[:, None, None], 1)[:, 0]
-            errs.append(float(np.linalg.norm(end - g, axis=-1).mean()))
-        out[name] = errs
+            errs[how] = float(np.linalg.norm(end - g, axis=-1).mean())
+        free = {k: float(a.free.mean()) for k, a in mine.items()}
+        out[name] = {"minFDE@1": errs, "free": free, "count": int(mask.sum())}
     return out
 
 
-def suite_passes(model) -> list[int]:
-    """The behaviour suite's checks passed at each of ``LAMS``."""
+def suite_passes(model) -> dict[str, int]:
+    """The behaviour suite's checks passed under each of ``RANKINGS``."""
     from hgcrn_jax.api import Forecaster
     from hgcrn_jax.graph.build import build_graph
     from hgcrn_jax.submission import to_city
 
     fc = Forecaster(model)
-    passed = [0] * len(LAMS)
+    passed = dict.fromkeys(RANKINGS, 0)
     for case in bh.suite():
         arrays, _ = build_graph(case.scenario, case.lane_map, model.cfg.graph)
         traj, probs = fc.predict_arrays(arrays, top_mode="probability")
         scores = np.log(np.maximum(probs, 1e-30)) * model.temperature  # softmax-equivalent
         i = int(np.flatnonzero(arrays["agent_track_id"] == case.subject)[0])
-        kin = kinematic_ends({k: v[None] for k, v in arrays.items()}, traj.shape[-2])[0]
+        rows = {k: v[None] for k, v in arrays.items()}
+        anchors = {k: a.take((0, i)) for k, a in anchors_of(rows, traj.shape[-2]).items()}
         city = to_city(traj[None], arrays["origin"][None], arrays["rotation"][None])[0]
-        for j, lam in enumerate(LAMS):
-            p = anchored_probs(traj[i], scores[i], kin[i], model, lam)
-            passed[j] += sum(o.passed for o in bh.evaluate(case, city[i], p))
+        for how in RANKINGS:
+            p = ranked_probs(traj[i], scores[i], anchors, model, how)
+            passed[how] += sum(o.passed for o in bh.evaluate(case, city[i], p))
     return passed
 
 
@@ -100,8 +118,6 @@ def measure(path: Path, data: Path) -> dict:
     res = {"model": str(path), "splits": {}}
     for split in ("val", "test"):
         res["splits"][split] = split_errors(model, load_data(data / split, model.cfg)[0])
-    val = res["splits"]["val"]["scored"]
-    res["fitted_lam"] = LAMS[int(np.argmin(val))]
     res["behaviour"] = suite_passes(model)
     res["checks"] = sum(len(c.checks) for c in bh.suite())
     return res
@@ -114,39 +130,52 @@ def _ms(xs: list[float], spec: str = ".2f") -> str:
 
 def tables(rows: list[dict], cmd: str) -> str:
     n = rows[0]["checks"]
+    runs = [r for r in rows if "pretrained" not in r["model"]] or rows
     lines = [
-        "# The top mode's risk anchored on the agent's own kinematics",
+        "# The top mode ranked with the agent's own kinematics",
         "",
-        f"`{cmd}`. The mode of least (1 - lam) x the expected endpoint error (lam = 0: "
-        "`model.top_mode=expected_error`, as shipped) + lam x its endpoint's distance to "
-        "the constant-acceleration endpoint is ranked first; every K = 6 metric is "
-        "unchanged. minFDE@1 (m) over the models (mean ± std); the behaviour suite's "
-        f"checks passed of {n} (mean, and the least of the models).",
+        f"`{cmd}`. Each ranking chooses among the same six modes of the same networks, so "
+        "every K = 6 metric is unchanged (the rankings: the script's docstring). minFDE@1 "
+        f"(m), mean ± std over the {len(runs)} runs (the shipped model is in the second "
+        f"table); the behaviour suite's checks passed of {n} (mean, and the least).",
         "",
-        "| lam | val focal | val scored | test focal | test scored | behaviour checks "
+        "| ranking | val focal | val scored | test focal | test scored | behaviour checks "
         "(mean) | behaviour checks (least) |",
         "|---|---|---|---|---|---|---|",
     ]
-    for j, lam in enumerate(LAMS):
+    for how in RANKINGS:
         cells = [
-            _ms([r["splits"][s][who][j] for r in rows])
+            _ms([r["splits"][s][who]["minFDE@1"][how] for r in runs])
             for s in ("val", "test")
             for who in ("focal", "scored")
         ]
-        beh = [r["behaviour"][j] for r in rows]
-        lines.append(f"| {lam:g} | " + " | ".join(cells) + f" | {np.mean(beh):.1f} | {min(beh)} |")
+        beh = [r["behaviour"][how] for r in runs]
+        lines.append(f"| {how} | " + " | ".join(cells) + f" | {np.mean(beh):.1f} | {min(beh)} |")
     lines += [
         "",
-        "| model | lam fitted on val (scored agents) | behaviour checks at lam = "
-        + " / ".join(f"{lam:g}" for lam in LAMS)
-        + " |",
+        "Each model: minFDE@1 on val / test (focal) and the checks passed, per ranking.",
+        "",
+        "| model | " + " | ".join(RANKINGS) + " |",
+        "|---|" + "---|" * len(RANKINGS),
     ]
-    lines.append("|---|---|---|")
     for r in rows:
+        cells = []
+        for how in RANKINGS:
+            v, t = (r["splits"][s]["focal"]["minFDE@1"][how] for s in ("val", "test"))
+            cells.append(f"{v:.2f} / {t:.2f}, {r['behaviour'][how]}")
+        lines.append(f"| {r['model']} | " + " | ".join(cells) + " |")
+    lines += [
+        "",
+        "The share of the agents free (no junction and no agent ahead in reach / no agent "
+        "ahead), on the first model's inputs (the same scenes for all):",
+        "",
+        "| split | focal | scored |",
+        "|---|---|---|",
+    ]
+    for s in ("val", "test"):
+        f = [rows[0]["splits"][s][who]["free"] for who in ("focal", "scored")]
         lines.append(
-            f"| {r['model']} | {r['fitted_lam']:g} | "
-            + " / ".join(str(b) for b in r["behaviour"])
-            + " |"
+            f"| {s} | " + " | ".join(f"{x['junctions']:.0%} / {x['agents']:.0%}" for x in f) + " |"
         )
     return "\n".join(lines) + "\n"
 
@@ -168,7 +197,9 @@ def main(argv: list[str] | None = None) -> int:
     )
     if args.data != Path("data/processed/tiny"):
         cmd += f" --data {args.data}"
-    write_results(args.out, tables(rows, cmd), {"lams": list(LAMS), "rows": rows}, echo=True)
+    write_results(
+        args.out, tables(rows, cmd), {"rankings": list(RANKINGS), "rows": rows}, echo=True
+    )
     return 0
 
 

@@ -62,7 +62,7 @@ def run_worlds(row: str, seed: int, data: Path, runs: Path) -> dict:
     metrics and constant velocity's on val and test, kept in the run's folder."""
     single = quality.run_one(row, seed, data, runs, log=lambda *_: None)
     follow = quality.row_config(row, seed).model.follow
-    run = runs / f"{row}-s{seed}"
+    run = quality.run_folder(runs, row, seed)
     done = run / WORLDS_FILE
     res = json.loads(done.read_text()) if done.is_file() else {}
     if res.get("follow", "none") != follow:  # scored before model.follow, or with another

@@ -32,7 +32,7 @@ from hgcrn_jax.configs import preset
 from hgcrn_jax.fsutil import write_json_atomic
 from hgcrn_jax.metrics import METRIC_COLUMNS, OFFROAD_DISTANCE
 from hgcrn_jax.provenance import read_environment
-from hgcrn_jax.runs import CALIBRATION_FILE, load_calibration, train_seconds
+from hgcrn_jax.runs import CALIBRATION_FILE, CONFIG_FILE, load_calibration, train_seconds
 from hgcrn_jax.scoring import evaluate
 from hgcrn_jax.training import train
 
@@ -80,19 +80,25 @@ STEPS: list[tuple[str, str, str] | tuple[str, str, str, str]] = [
         "lane_candidates",
     ),
     (
+        "kinematic_rank",
+        "model.top_mode=kinematic",
+        "kinematic + the top mode of a road user with no junction and no agent ahead in"
+        " its reach: the mode nearest its constant-acceleration endpoint",
+    ),
+    (
         "free_roads",
         "",
         "kinematic trained on the mix free_roads: a fifth of the training split from a"
         " generated quarter of free-flowing streets (val and test the same scenes)",
-        "kinematic",
+        "kinematic_rank",
     ),
     (
         "worlds",
         "model.decoder=worlds train.wta=scene model.follow=world",
-        "kinematic + one score per world from a scene-level head, joint"
+        "kinematic_rank + one score per world from a scene-level head, joint"
         " winner-takes-all, each mode behind its leader's mode of the same world (the"
         " multi-agent track)",
-        "kinematic",
+        "kinematic_rank",
     ),
     (
         "worlds_marginal",
@@ -113,7 +119,10 @@ STEPS: list[tuple[str, str, str] | tuple[str, str, str, str]] = [
         "top_mode",
     ),
 ]
-DEFAULT_ROW = "kinematic"  # the default recipe: what `make train` trains
+DEFAULT_ROW = "kinematic_rank"  # the default recipe: what `make train` trains
+# rows whose change is a prediction-time choice only (model.top_mode): the same training
+# as the row named, so they score that row's runs (``run_folder``)
+SCORED_ON = {"kinematic_rank": "kinematic"}
 # rows of the default recipe trained on another mix of the simulator (``simulate --mix``,
 # ``data_prep/sim/catalog.py``: MIXES): row -> mix
 DATA_ROWS = {"free_roads": "free_roads"}
@@ -157,6 +166,8 @@ METRICS = METRIC_COLUMNS
 PAIRED = "ranked_by_probability"  # a row's runs scored again with model.top_mode=probability
 # a row's runs scored again with the top mode's risk weighed by the probabilities (T_top = T)
 PLAIN_RISK = "top_mode_risk_by_probabilities"
+# a kinematic row's runs ranked again by the learnt scores alone (model.top_mode=expected_error)
+LEARNT_RANK = "ranked_by_expected_error"
 # a row's runs scored again with no mode held behind its leader (model.follow=none)
 UNFOLLOWED = "without_follow"
 TRUST = ("offroad_endpoints", "backwards_modes")
@@ -168,15 +179,27 @@ def row_config(name: str, seed: int):
     return override(preset(base), [*extra, f"train.seed={seed}"])
 
 
+def run_folder(runs: Path, name: str, seed: int) -> Path:
+    """The run folder of one (row, seed): a row of ``SCORED_ON`` scores another's."""
+    return runs / f"{SCORED_ON.get(name, name)}-s{seed}"
+
+
+def result_file(runs: Path, name: str, seed: int) -> Path:
+    """Where one (row, seed)'s scores are kept, in its run folder."""
+    suffix = f"_{name}" if name in SCORED_ON else ""
+    return run_folder(runs, name, seed) / f"eval_quality{suffix}.json"
+
+
 def run_one(name: str, seed: int, data: Path, runs: Path, log, real: Path | None = None) -> dict:
     """Train (or resume) one (row, seed) and evaluate it on val and test (and on the raw
     scenes of ``real``); a finished run is only re-scored where something is missing."""
     cfg = row_config(name, seed)
-    run = runs / f"{name}-s{seed}"
-    done = run / "eval_quality.json"
+    run = run_folder(runs, name, seed)
+    done = result_file(runs, name, seed)
     res = json.loads(done.read_text()) if done.is_file() else None
     if res is None:
-        train(cfg, data, run, log=log)
+        trained = row_config(SCORED_ON.get(name, name), seed)  # what the folder trains
+        train(trained, data, run, log=log)
         res = {"row": name, "seed": seed, "train_seconds": round(train_seconds(run), 1)}
         res["environment"] = read_environment(run)  # the versions behind its numbers
         stale = True
@@ -188,42 +211,62 @@ def run_one(name: str, seed: int, data: Path, runs: Path, log, real: Path | None
         stale = stale or res.get("follow", "none") != cfg.model.follow
         if stale:
             recalibrate(run, data, follow=cfg.model.follow)
+        # or ranked another way than the row's model.top_mode (a scored-on row's, or a
+        # preset's default changed since its run was trained)
+        stale = stale or res.get("top_mode", _trained_top_mode(run)) != cfg.model.top_mode
     quiet = lambda _: None  # noqa: E731
-    follow = cfg.model.follow  # the row's (a run's config.json from before it has none)
+    # the row's choices at prediction time, not the run folder's config.json
+    how, follow = cfg.model.top_mode, cfg.model.follow
     if stale:
         for split in ("val", "test"):
-            res[split] = evaluate(run, data / split, log=quiet, follow=follow)["metrics"]
+            res[split] = evaluate(run, data / split, log=quiet, follow=follow, top_mode=how)[
+                "metrics"
+            ]
     if stale and real is None:  # scored as it was before: not this run's any more
         res.pop("real", None)
     if real is not None and (stale or "real" not in res):
-        res["real"] = evaluate(run, real, log=quiet, follow=follow)["metrics"]
+        res["real"] = evaluate(run, real, log=quiet, follow=follow, top_mode=how)["metrics"]
         stale = True
     where = {"val": data / "val", "test": data / "test", **({"real": real} if real else {})}
-    if cfg.model.top_mode != "probability" and (stale or PAIRED not in res):
+    ranked = how != "probability"
+    if ranked and (stale or PAIRED not in res):
         # the same network with the paper's ranking: a paired before/after of the top mode
         res[PAIRED] = {
             k: evaluate(run, v, log=quiet, top_mode="probability", follow=follow)["metrics"]
             for k, v in where.items()
         }
         stale = True
-    if cfg.model.top_mode != "probability" and (stale or PLAIN_RISK not in res):
-        # the same ranking with its risk weighed by the probabilities: T_top's before/after
-        res[PLAIN_RISK] = {
-            k: evaluate(run, v, log=quiet, plain_risk=True, follow=follow)["metrics"]
+    if how == "kinematic" and (stale or LEARNT_RANK not in res):
+        # the same network ranked by the learnt scores alone: the anchor's before/after
+        res[LEARNT_RANK] = {
+            k: evaluate(run, v, log=quiet, top_mode="expected_error", follow=follow)["metrics"]
             for k, v in where.items()
         }
         stale = True
-    if cfg.model.follow != "none" and (stale or UNFOLLOWED not in res):
+    if ranked and (stale or PLAIN_RISK not in res):
+        # the same ranking with its risk weighed by the probabilities: T_top's before/after
+        res[PLAIN_RISK] = {
+            k: evaluate(run, v, log=quiet, plain_risk=True, follow=follow, top_mode=how)["metrics"]
+            for k, v in where.items()
+        }
+        stale = True
+    if follow != "none" and (stale or UNFOLLOWED not in res):
         # the same forecasts with no mode held behind its leader: model.follow's before/after
         res[UNFOLLOWED] = {
-            k: evaluate(run, v, log=quiet, follow="none")["metrics"] for k, v in where.items()
+            k: evaluate(run, v, log=quiet, follow="none", top_mode=how)["metrics"]
+            for k, v in where.items()
         }
         stale = True
     if stale:
-        res["follow"] = cfg.model.follow
+        res["follow"], res["top_mode"] = follow, how
         res["top_mode_temperature"] = load_calibration(run)[1]  # None: T_top = T
         write_json_atomic(done, res)
     return res
+
+
+def _trained_top_mode(run: Path) -> str:
+    """The model.top_mode a run folder was trained with (its config.json)."""
+    return json.loads((run / CONFIG_FILE).read_text())["model"]["top_mode"]
 
 
 def _mean_std(values: list[float]) -> str:
@@ -250,6 +293,10 @@ def table(results: dict[str, list[dict]], split: str) -> str:
         paired = [r[PAIRED][split] for r in rs if split in r.get(PAIRED, {})]
         if paired:
             entries.append((f"{name}, ranked by probability", "the same runs, before", paired))
+        learnt = [r[LEARNT_RANK][split] for r in rs if split in r.get(LEARNT_RANK, {})]
+        if learnt:
+            what = "the same runs, ranked by the learnt scores alone (expected_error)"
+            entries.append((f"{name}, ranked by expected_error", what, learnt))
         before = [r[PLAIN_RISK][split] for r in rs if split in r.get(PLAIN_RISK, {})]
         if before:
             what = "the same runs, the top mode's risk weighed by the probabilities (T_top = T)"
@@ -316,7 +363,7 @@ def main(argv: list[str] | None = None) -> int:
 
     def finished_cell(cell: tuple[str, int]) -> dict | None:
         name, seed = cell
-        done = args.runs / f"{name}-s{seed}" / "eval_quality.json"
+        done = result_file(args.runs, name, seed)
         old = next((r for r in kept.get(name, []) if r.get("seed") == seed), None)
         if old is not None and not done.is_file():
             return old  # measured before (a run directory not kept)

@@ -107,6 +107,7 @@ def per_scene(data, traj, probs) -> dict[str, list[float]]:
 
 
 def _evaluate(run: Path, data_root: Path) -> dict:
+    from hgcrn_jax.anchor import anchor_for
     from hgcrn_jax.prediction import predict_split, probabilities
     from hgcrn_jax.runs import load_model
     from hgcrn_jax.scoring import load_data, score
@@ -116,7 +117,9 @@ def _evaluate(run: Path, data_root: Path) -> dict:
     for split in splits(data_root):
         data, _, _ = load_data(data_root / split, model.cfg)
         traj, sc = predict_split(model.predict, model.params, data, model.budgets)
-        probs = probabilities(traj, sc, model.temperature, model.cfg.model.top_mode)
+        how = model.cfg.model.top_mode
+        anchor = anchor_for(how, data, traj.shape[-2])
+        probs = probabilities(traj, sc, model.temperature, how, anchor=anchor)
         out[split] = {
             "metrics": score(data, traj, probs, model.cfg.graph.lane_radius),
             "scenes": per_scene(data, traj, probs),

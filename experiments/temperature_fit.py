@@ -15,6 +15,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from experiments.harness import Arg, add_shared, parser, write_markdown
+from hgcrn_jax.anchor import anchor_for
 from hgcrn_jax.batching import take
 from hgcrn_jax.calibration import calibration_halves, fit_temperature
 from hgcrn_jax.checkpoints import quiet_checkpoint_logs
@@ -36,10 +37,13 @@ def compare(model_dir: Path, data: Path, report: str) -> list[str]:
     fit, held = calibration_halves(len(traj))
     rows = []
     for fitted_on in ("probability", how):
-        t = fit_temperature(take(val, fit), traj[fit], sc[fit], fitted_on)
+        half = take(val, fit)
+        anchor = anchor_for(fitted_on, half, traj.shape[-2])
+        t = fit_temperature(half, traj[fit], sc[fit], fitted_on, anchor)
         cells = [f"{t:.3f}"]
         for d, tr, s in ((take(val, held), traj[held], sc[held]), split[report]):
-            res = score(d, tr, probabilities(tr, s, t, how))["model/focal"]
+            anchor = anchor_for(how, d, tr.shape[-2])
+            res = score(d, tr, probabilities(tr, s, t, how, anchor=anchor))["model/focal"]
             cells += [f"{res['brier-minFDE@6']:.3f}", f"{res['minFDE@1']:.3f}"]
         what = "plain softmax (training)" if fitted_on == "probability" else f"ranked ({how})"
         rows.append(f"| {model_dir} | {what} | " + " | ".join(cells) + " |")

@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from experiments.harness import Arg, add_shared, parser, write_results
+from hgcrn_jax.anchor import anchor_for
 from hgcrn_jax.batching import take
 from hgcrn_jax.calibration import calibration_halves, fit_temperature, fit_top_mode_temperature
 from hgcrn_jax.checkpoints import quiet_checkpoint_logs
@@ -45,9 +46,11 @@ def compare(model_dir: Path, data: Path, report: str, real: Path | None) -> dict
             d = load_data(path, m.cfg)[0]
             where[name] = (d, *predict_split(m.predict, m.params, d, m.budgets))
     out = {"model": str(model_dir), "temperature": t, "top_mode_temperature": t_top}
+    how = m.cfg.model.top_mode
     for name, (d, tr, s) in where.items():
+        anchor = anchor_for(how, d, tr.shape[-2])
         out[name] = {
-            which: score(d, tr, probabilities(tr, s, t, m.cfg.model.top_mode, top), radius)
+            which: score(d, tr, probabilities(tr, s, t, how, top, anchor), radius)
             for which, top in (("before", t), ("after", t_top))
         }
         out[name]["constant_velocity"] = out[name]["after"]["constant_velocity/focal"]

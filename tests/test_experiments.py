@@ -286,7 +286,7 @@ def test_the_temperature_fit_report_scores_both_fits(trained_run, tiny_processed
     rows = [r for r in out.read_text().splitlines() if r.startswith(f"| {trained_run} |")]
     assert [r.split(" | ")[1] for r in rows] == [
         "plain softmax (training)",
-        "ranked (expected_error)",
+        "ranked (kinematic)",  # the tiny preset's model.top_mode
     ]
     for r in rows:
         temp, *metrics = (float(c) for c in r.strip(" |").split(" | ")[2:])
@@ -299,6 +299,7 @@ def test_the_top_mode_fit_report_is_what_eval_gives_after_and_t_top_t_before(
     """Its "after" column refits T_top as training did, so it equals eval's numbers with
     the run's calibration; its "before" column equals eval's with T_top = T."""
     from experiments.top_mode_fit import main as fit_main
+    from hgcrn_jax.anchor import anchor_for
     from hgcrn_jax.prediction import predict_split, probabilities
     from hgcrn_jax.runs import load_model
     from hgcrn_jax.scoring import evaluate, load_data, score
@@ -315,7 +316,8 @@ def test_the_top_mode_fit_report_is_what_eval_gives_after_and_t_top_t_before(
     m = load_model(trained_run)
     data = load_data(tiny_processed / "val", m.cfg)[0]
     traj, sc = predict_split(m.predict, m.params, data, m.budgets)
-    plain = probabilities(traj, sc, m.temperature, "expected_error")
+    anchor = anchor_for(m.cfg.model.top_mode, data, traj.shape[-2])
+    plain = probabilities(traj, sc, m.temperature, m.cfg.model.top_mode, anchor=anchor)
     np.testing.assert_equal(row["val"]["before"], score(data, traj, plain, m.cfg.graph.lane_radius))
     plain = evaluate(trained_run, tiny_processed / "val", log=lambda _: None, plain_risk=True)
     np.testing.assert_equal(row["val"]["before"]["model/focal"], plain["metrics"]["model/focal"])
@@ -782,7 +784,7 @@ def test_the_multi_world_table_checks_the_tracks_targets(tmp_path, monkeypatch):
         return {**m, "scenes": 3, "actors": 7}
 
     def fake_run_one(row, seed, data, runs, log):
-        (runs / f"{row}-s{seed}").mkdir(parents=True, exist_ok=True)
+        mw.quality.run_folder(runs, row, seed).mkdir(parents=True, exist_ok=True)
         focal = {"model/focal": {"minFDE@1": 10.0 + 0.1 * seed, "minFDE@6": 5.0}}
         return {"val": focal, "test": focal}
 
@@ -808,7 +810,8 @@ def test_the_multi_world_table_checks_the_tracks_targets(tmp_path, monkeypatch):
     evaluations = (1 + len(mw.JOINTS)) * 2 * 2 * 2
     assert len(mw.JOINTS) == 3 and len(evaluated) == evaluations
     assert {f for r, _, f in evaluated if r.startswith(mw.JOINT)} == {"world", "none"}
-    assert {f for r, _, f in evaluated if r.startswith(mw.MARGINAL)} == {"kinematic", "none"}
+    marginal = mw.quality.run_folder(tmp_path, mw.MARGINAL, 0).name[: -len("-s0")]
+    assert {f for r, _, f in evaluated if r.startswith(marginal)} == {"kinematic", "none"}
     md = out.with_suffix(".md").read_text()
     assert "| constant velocity (one world) | - | 3.000" in md
     assert "| joint decoder (worlds), model.follow=world | 2 | 1.005 ± 0.007" in md
@@ -836,13 +839,15 @@ def test_the_multi_world_table_checks_the_tracks_targets(tmp_path, monkeypatch):
     assert out.with_suffix(".md").read_text() == md
 
 
-def test_the_kinematic_anchor_ranks_as_shipped_at_zero_and_follows_the_kinematics_at_one():
-    """Four modes ending at 0, 30, 50 and 60 m along x; at lam = 0 the anchored risk ranks
-    as ``model.top_mode=expected_error`` does, at lam = 1 the mode nearest the
-    constant-acceleration endpoint (58 m) goes first; the set of probabilities stays."""
+def test_the_kinematic_anchor_experiment_ranks_as_the_library_and_free_agents_by_kinematics():
+    """Four modes ending at 0, 30, 50 and 60 m along x, the constant-acceleration endpoint
+    at 58 m: the learnt ranking and ``kinematic`` for an agent that is not free are the
+    library's ``expected_error``; a free agent's top mode is the one ending at 60 m (with
+    junctions counted or not, as each anchor says); the set of probabilities stays."""
     from types import SimpleNamespace
 
-    from experiments.kinematic_anchor import anchored_probs
+    from experiments.kinematic_anchor import RANKINGS, ranked_probs
+    from hgcrn_jax.anchor import Anchor
     from hgcrn_jax.prediction import probabilities
 
     ends = np.array([0.0, 30.0, 50.0, 60.0])
@@ -850,9 +855,22 @@ def test_the_kinematic_anchor_ranks_as_shipped_at_zero_and_follows_the_kinematic
     traj[0, :, -1, 0] = ends
     scores = np.log(np.array([[0.4, 0.3, 0.2, 0.1]]))
     model = SimpleNamespace(temperature=1.0, top_mode_temperature=2.0)
-    kin = np.array([[58.0, 0.0]])
-    shipped = probabilities(traj, scores, 1.0, "expected_error", 2.0)
-    np.testing.assert_allclose(anchored_probs(traj, scores, kin, model, 0.0), shipped)
-    at_one = anchored_probs(traj, scores, kin, model, 1.0)
-    assert at_one.argmax(-1).tolist() == [3]
-    np.testing.assert_allclose(np.sort(at_one), np.sort(shipped))
+    end = np.array([[58.0, 0.0]])
+
+    def anchors(junctions: bool, agents: bool) -> dict[str, Anchor]:
+        return {
+            "junctions": Anchor(end, np.array([junctions])),
+            "agents": Anchor(end, np.array([agents])),
+        }
+
+    learnt = probabilities(traj, scores, 1.0, "expected_error", 2.0)
+    assert learnt.argmax(-1).tolist() != [3]
+    near_junction = anchors(False, True)  # free but for a junction ahead
+    top = {how: ranked_probs(traj, scores, near_junction, model, how) for how in RANKINGS}
+    np.testing.assert_allclose(top["expected_error"], learnt)
+    np.testing.assert_allclose(top["kinematic"], learnt)
+    assert top["kinematic, junctions ignored"].argmax(-1).tolist() == [3]
+    free = ranked_probs(traj, scores, anchors(True, True), model, "kinematic")
+    assert free.argmax(-1).tolist() == [3]
+    for p in (*top.values(), free):
+        np.testing.assert_allclose(np.sort(p), np.sort(learnt))

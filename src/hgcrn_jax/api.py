@@ -49,22 +49,25 @@ class Forecaster:
         trust_plugins: bool = False,
         plugins: Sequence[str] = (),
         follow: str | None = None,
+        top_mode: str | None = None,
     ) -> Forecaster:
         """A trained run or model folder. A folder whose model has parts of its own
         (plugins) is refused (UntrustedCodeError) unless ``trust_plugins`` lets its
         copies of the plugin files run; ``plugins`` are files or modules of yours to
         import first (a module the folder names is imported only from here).
-        ``follow`` overrides its ``model.follow``."""
+        ``follow`` and ``top_mode`` override its ``model.follow`` and ``model.top_mode``."""
         from hgcrn_jax.runs import load_model  # the model's code: not for artifacts
 
-        return Forecaster(load_model(Path(run), trust_plugins, plugins, follow))
+        return Forecaster(load_model(Path(run), trust_plugins, plugins, follow, top_mode))
 
     @staticmethod
-    def pretrained(name: str = "standard", follow: str | None = None) -> Forecaster:
+    def pretrained(
+        name: str = "standard", follow: str | None = None, top_mode: str | None = None
+    ) -> Forecaster:
         """A model that ships with the package (``hgcrn_jax.pretrained``): no training."""
         from hgcrn_jax import pretrained
 
-        return Forecaster.from_run(pretrained.path(name), follow=follow)
+        return Forecaster.from_run(pretrained.path(name), follow=follow, top_mode=top_mode)
 
     def predict_arrays(
         self, arrays: dict[str, np.ndarray], source: str = "<arrays>", top_mode: str | None = None
@@ -81,8 +84,8 @@ class Forecaster:
         m = self.model
         budgets = pick_bucket(rows, m.buckets) if m.buckets else full_budgets(rows, 1)
         traj, scores = m.predict(m.params, pack(rows, budgets))
-        traj = np.asarray(traj)[0]
-        return traj, m.probabilities(traj, scores[0], top_mode)
+        traj = np.asarray(traj)
+        return traj[0], m.probabilities(traj, np.asarray(scores), top_mode, rows)[0]
 
     def forecast(
         self, scenario_dir: str | Path, all_agents: bool = False

@@ -11,6 +11,7 @@ from typing import Any
 
 import numpy as np
 
+from hgcrn_jax.anchor import Anchor, anchor_for
 from hgcrn_jax.batching import EdgeBudgets, take
 from hgcrn_jax.config import Config
 from hgcrn_jax.fsutil import write_json_atomic
@@ -35,6 +36,7 @@ def fit_temperature(
     forecasts: np.ndarray,
     scores: np.ndarray,
     top_mode: str = "probability",
+    anchor: Anchor | None = None,
 ) -> float:
     """The softmax temperature T minimising the Brier term (1 - p_{k*})^2 over eligible
     agents (k* = the minimum-FDE mode), p = ``probabilities(forecasts, scores, T,
@@ -42,7 +44,8 @@ def fit_temperature(
     which only brier-minFDE depends. Under ``expected_error`` the top mode depends on T
     too; fitting on those ranked probabilities instead moved the held-out Brier term of
     the standard recipe's seeds 0-1 by under 0.01 m and made test minFDE@1 worse
-    (``experiments/temperature_fit.py``), so training keeps the plain fit."""
+    (``experiments/temperature_fit.py``), so training keeps the plain fit. ``anchor``
+    (S, A, as the forecasts) is ``kinematic``'s (``anchor.anchor_for``)."""
     _, mask = eligible({k: v[: len(forecasts)] for k, v in data.items()})
     if not mask.any():
         return 1.0
@@ -51,11 +54,14 @@ def fit_temperature(
     fde = np.linalg.norm(traj[:, :, -1] - gt[:, None, -1], axis=-1)
     k = fde.argmin(-1)[:, None]
     q = scores[mask]
+    anchor = None if anchor is None else anchor.take(mask)
     grid = np.exp(np.linspace(np.log(0.02), np.log(50.0), 161))
-    loss = [
-        np.mean((1 - np.take_along_axis(probabilities(traj, q, t, top_mode), k, -1)) ** 2)
-        for t in grid
-    ]
+
+    def brier(t: float) -> float:
+        p = probabilities(traj, q, t, top_mode, anchor=anchor)
+        return float(np.mean((1 - np.take_along_axis(p, k, -1)) ** 2))
+
+    loss = [brier(t) for t in grid]
     return float(grid[int(np.argmin(loss))])
 
 
@@ -119,7 +125,9 @@ def calibrate(
     write_temperature(run, temp, "val, even positions", step, top, TOP_MODE_FITTED_ON)
     report = take(val, held)
     radius = cfg.graph.lane_radius
-    ranked = probabilities(traj[held], scores[held], temp, cfg.model.top_mode, top)
+    how = cfg.model.top_mode
+    anchor = anchor_for(how, report, traj.shape[-2])
+    ranked = probabilities(traj[held], scores[held], temp, how, top, anchor)
     return {
         "temperature": temp,
         "top_mode_temperature": top,

@@ -101,7 +101,7 @@ class GraphConfig:
 # by ``model.registry.check`` when a model is built, since plugins can add to them
 CHOICES: dict[str, tuple[str, ...]] = {
     "model.norm": ("nodes", "all", "none"),
-    "model.top_mode": ("expected_error", "probability"),
+    "model.top_mode": ("expected_error", "kinematic", "probability"),
     "model.follow": ("kinematic", "world", "none"),
     "model.dtype": ("float32", "bfloat16"),
     "train.score_loss": ("max_margin", "cross_entropy"),
@@ -262,8 +262,11 @@ class ModelConfig:
         top_mode: which mode gets the highest probability (the @1 forecast):
             expected_error, the one nearest the others' endpoints on average under the
             forecast's own probabilities (a minimum-Bayes-risk choice), or probability,
-            the most probable (the paper's). An inference-time choice
-            (``prediction.rank_top_mode``): training is the same for both.
+            the most probable (the paper's), or kinematic: expected_error, except that a
+            road user with no junction and no other agent ahead within its reach gets
+            the mode nearest its own constant-acceleration endpoint (``anchor``). An
+            inference-time choice (``prediction.rank_top_mode``): training is the same
+            for all.
         follow: what holds each road user's modes behind the car ahead of it in its lane
             (``model.follow``): kinematic (that car's constant-acceleration path), world
             (its own mode k, for the multi-agent track's worlds) or none. Applied to the
@@ -290,7 +293,7 @@ class ModelConfig:
     norm: str = "nodes"
     local_motion: bool = True
     remat: bool = False
-    top_mode: str = "expected_error"
+    top_mode: str = "kinematic"
     follow: str = "kinematic"
     dtype: str = "float32"
 

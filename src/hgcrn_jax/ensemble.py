@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 from sklearn.cluster import KMeans
 
+from hgcrn_jax.anchor import anchor_for
 from hgcrn_jax.errors import InputError, MissingFileError
 from hgcrn_jax.prediction import predict_split, rank_top_mode, softmax
 
@@ -109,7 +110,8 @@ def forecast(
     """The ensemble's forecasts of a split: the ``clustered`` agents combined, then the
     top mode chosen among the cluster centres (``model.top_mode``)."""
     traj, probs = combine(member_traj, member_probs, clustered(data), mode, weights=weights)
-    return traj, rank_top_mode(traj, probs, top_mode)
+    anchor = anchor_for(top_mode, data, traj.shape[-2])
+    return traj, rank_top_mode(traj, probs, top_mode, anchor=anchor)
 
 
 def clustered(data: dict[str, np.ndarray]) -> np.ndarray:

@@ -91,7 +91,9 @@ def parser() -> argparse.ArgumentParser:
         choices=CHOICES["model.top_mode"],
         default=None,
         help="which mode gets the top probability, overriding the run's model.top_mode: "
-        "expected_error (least expected endpoint error) or probability (the most probable)",
+        "expected_error (least expected endpoint error), kinematic (expected_error, and "
+        "where nothing ahead asks an agent to stop the mode nearest its own "
+        "constant-acceleration endpoint) or probability (the most probable)",
     )
     ap.add_argument(
         "--follow",

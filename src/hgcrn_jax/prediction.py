@@ -18,6 +18,7 @@ import jax
 import numpy as np
 
 from hgcrn_jax import schema
+from hgcrn_jax.anchor import Anchor
 from hgcrn_jax.batching import EdgeBudgets, eval_batches
 from hgcrn_jax.config import Config
 from hgcrn_jax.scenario import STEP_S
@@ -114,7 +115,11 @@ def softmax(x: np.ndarray) -> np.ndarray:
 
 
 def rank_top_mode(
-    traj: np.ndarray, probs: np.ndarray, how: str, weights: np.ndarray | None = None
+    traj: np.ndarray,
+    probs: np.ndarray,
+    how: str,
+    weights: np.ndarray | None = None,
+    anchor: Anchor | None = None,
 ) -> np.ndarray:
     """traj (..., K, F, 2), probs (..., K) -> probs with the top mode chosen by ``how``
     (``model.top_mode``). ``probability`` leaves them as they are. ``expected_error``
@@ -123,14 +128,22 @@ def rank_top_mode(
     will turn out best: argmin_k sum_j w_j |end_k - end_j|, the minimum-Bayes-risk choice
     for minFDE@1. Under winner-takes-all training the most probable mode is often an
     extreme one (a braking or an accelerating variant of the same path); the central one
-    is what a single forecast should be. The two modes swap probabilities, so the set of
-    K probabilities, and every K = 6 metric except through the Brier term of the best
-    mode, is unchanged."""
+    is what a single forecast should be. ``kinematic`` is ``expected_error`` except for
+    the agents ``anchor`` (``anchor.Anchor``, indexed as traj's leading axes) marks free:
+    there the mode whose endpoint is nearest the agent's constant-acceleration endpoint.
+    The two modes swap probabilities, so the set of K probabilities, and every K = 6
+    metric except through the Brier term of the best mode, is unchanged."""
     if how == "probability":
         return probs
-    if how != "expected_error":
-        raise ValueError(f"model.top_mode={how!r}: expected_error or probability")
-    return put_first(probs, endpoint_risk(traj, probs if weights is None else weights))
+    if how not in ("expected_error", "kinematic"):
+        raise ValueError(f"model.top_mode={how!r}: expected_error, kinematic or probability")
+    risk = endpoint_risk(traj, probs if weights is None else weights)
+    if how == "kinematic":
+        if anchor is None:
+            raise ValueError("model.top_mode=kinematic needs the agents' anchor.Anchor")
+        off = np.linalg.norm(traj[..., -1, :] - anchor.end[..., None, :], axis=-1)  # (..., K)
+        risk = np.where(anchor.free[..., None], off, risk)
+    return put_first(probs, risk)
 
 
 def endpoint_risk(traj: np.ndarray, weights: np.ndarray) -> np.ndarray:
@@ -157,15 +170,17 @@ def probabilities(
     temperature: float,
     top_mode: str,
     top_mode_temperature: float | None = None,
+    anchor: Anchor | None = None,
 ) -> np.ndarray:
     """The forecast's probabilities (..., K) from the model's scores: softmax(scores / T),
     the top mode chosen by ``top_mode`` (``rank_top_mode``) with the expected error
     weighed by softmax(scores / ``top_mode_temperature``) (by the probabilities
-    themselves where None: runs calibrated before it was fitted)."""
+    themselves where None: runs calibrated before it was fitted) and, for ``kinematic``,
+    the agents' ``anchor``."""
     scores = np.asarray(scores, np.float64)
     top_t = top_mode_temperature
     weights = None if top_t is None else softmax(scores / top_t)
-    return rank_top_mode(traj, softmax(scores / temperature), top_mode, weights)
+    return rank_top_mode(traj, softmax(scores / temperature), top_mode, weights, anchor)
 
 
 def predict_split(

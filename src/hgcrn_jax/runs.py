@@ -320,17 +320,21 @@ def load_model(
     trust_plugins: bool = False,
     plugins: Sequence[str] = (),
     follow: str | None = None,
+    top_mode: str | None = None,
 ) -> TrainedModel:
     """The run's best checkpoint (its latest where none was saved), or a model folder's
     parameters, ready to predict. The folder's plugins are imported only with
     ``trust_plugins``; ``plugins`` are the user's own (``runs.load_run_plugins``).
-    ``follow`` overrides the run's ``model.follow`` (a prediction-time choice)."""
+    ``follow`` and ``top_mode`` override the run's ``model.follow`` and
+    ``model.top_mode`` (prediction-time choices)."""
     run = Path(run)
     if not run.is_dir():
         raise MissingFileError(run, "run directory does not exist")
     cfg, budgets = load_run_config(run)
     if follow is not None and follow != cfg.model.follow:
         cfg = override(cfg, [f"model.follow={follow}"])
+    if top_mode is not None and top_mode != cfg.model.top_mode:
+        cfg = override(cfg, [f"model.top_mode={top_mode}"])
     load_run_plugins(run, cfg, trust_plugins, plugins)
     try:
         registry.check(cfg)

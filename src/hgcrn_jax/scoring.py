@@ -15,6 +15,7 @@ import numpy as np
 from tqdm import tqdm
 
 from hgcrn_jax import metrics, schema
+from hgcrn_jax.anchor import anchor_for
 from hgcrn_jax.config import Config
 from hgcrn_jax.ensemble import forecast, members, predict_members
 from hgcrn_jax.errors import InputError, MissingFileError
@@ -307,7 +308,8 @@ def _forecast_one(model, data: dict[str, np.ndarray], top_mode: str, plain_risk:
     traj, scores = predict_split(model.predict, model.params, data, model.budgets, progress=bar)
     bar.close()
     top_t = None if plain_risk else model.top_mode_temperature
-    ranked = probabilities(traj, scores, model.temperature, top_mode, top_t)
+    anchor = anchor_for(top_mode, data, traj.shape[-2])
+    ranked = probabilities(traj, scores, model.temperature, top_mode, top_t, anchor)
     return traj, ranked, probabilities(traj, scores, model.temperature, "probability")
 
 

@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 
 from hgcrn_jax import schema
+from hgcrn_jax.anchor import anchor_for
 from hgcrn_jax.batching import EdgeBudgets, pack
 from hgcrn_jax.config import Config
 from hgcrn_jax.prediction import Predict, probabilities
@@ -56,12 +57,19 @@ class TrainedModel:
         return f"the {c['kind']} checkpoint, step {c['step']}{score_txt}"
 
     def probabilities(
-        self, traj: np.ndarray, scores: np.ndarray, top_mode: str | None = None
+        self,
+        traj: np.ndarray,
+        scores: np.ndarray,
+        top_mode: str | None = None,
+        inputs: dict[str, np.ndarray] | None = None,
     ) -> np.ndarray:
         """The forecast's probabilities (..., K), calibrated and with the top mode ranked
-        by ``top_mode`` (the configuration's ``model.top_mode`` where None)."""
+        by ``top_mode`` (the configuration's ``model.top_mode`` where None). ``inputs``,
+        the model inputs of the same scenes (S, ...; traj (S, A, K, F, 2)), are what
+        ``kinematic`` reads its anchor from (``anchor.anchor_for``)."""
         how = top_mode or self.cfg.model.top_mode
-        return probabilities(traj, scores, self.temperature, how, self.top_mode_temperature)
+        anchor = None if inputs is None else anchor_for(how, inputs, traj.shape[-2])
+        return probabilities(traj, scores, self.temperature, how, self.top_mode_temperature, anchor)
 
 
 def empty_batch(cfg: Config, budgets: EdgeBudgets) -> dict[str, np.ndarray]:

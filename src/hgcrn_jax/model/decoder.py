@@ -56,13 +56,13 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from hgcrn_jax.anchor import ACCEL_RANGE
 from hgcrn_jax.model.graph_batch import COORD_SCALE
 from hgcrn_jax.model.layers import MLP
 from hgcrn_jax.model.ops import gather
 from hgcrn_jax.scenario import STEP_S
 
 PATH_DEGREE = 8
-ACCEL_RANGE = (-8.0, 4.0)  # m/s^2: a car's hardest braking and strongest acceleration
 
 
 def bernstein_interior(num_future: int, degree: int) -> jnp.ndarray:

@@ -1,0 +1,121 @@
+"""The kinematic anchor of the top mode (``model.top_mode=kinematic``): where nothing
+ahead asks a road user to stop, its own kinematics say where it goes.
+
+Under winner-takes-all training the scores learn the simulator's prior, and in its towns
+most cars are near junctions with signals that stop them: a steady car on a free road
+gets a braking top mode (``experiments/results/diagnosis.md``). A forecast's other modes
+usually hold one that follows the car's own kinematics. So for a road user that is
+*unhindered* now — no intersection lane piece and no other agent ahead of it in its lane
+within the distance constant velocity takes it in the forecast (at least
+``REACH_MIN_M``) — the top mode is the mode whose endpoint is nearest its
+constant-acceleration endpoint (the kinematic decoder's prior, ``decoder.kinematic_path``:
+held at rest once a braking car stops). Everyone else keeps the learnt ranking
+(``expected_error``). It looks only at what the model sees: the history now and the lane
+crop (``graph.lane_radius``); nothing beyond the crop counts as ahead. Numpy only, so
+that an artifact ranks as the live model does without the model's code.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+from hgcrn_jax.scenario import ROAD_USERS, STEP_S
+
+ACCEL_RANGE = (-8.0, 4.0)  # m/s^2: a car's hardest braking and strongest acceleration
+REACH_MIN_M = 30.0  # the least distance ahead looked at, for slow and standing agents
+BEHIND_M = -5.0  # a junction piece this far behind the agent's centre still counts
+JUNCTION_LATERAL_M = 10.0  # either side of the heading line: a junction "ahead"
+LANE_HALF_M = 2.5  # either side of the heading line: an agent ahead "in its lane"
+INTERSECTION_FEATURE = 4  # lane_feat column (graph.lanes.LaneNodes.features)
+
+
+class Anchor(NamedTuple):
+    """Per agent: ``end`` (..., 2) its constant-acceleration endpoint (scenario frame,
+    metres) and ``free`` (...) whether nothing ahead of it asks it to stop."""
+
+    end: np.ndarray
+    free: np.ndarray
+
+    def take(self, index) -> Anchor:
+        """The anchor of the agents ``index`` selects (as the forecasts are indexed)."""
+        return Anchor(self.end[index], self.free[index])
+
+
+def kinematic_ends(data: dict[str, np.ndarray], num_future: int) -> np.ndarray:
+    """(S, A, 2) scenario frame: each agent's constant-acceleration endpoint, from the
+    model inputs of S scenes (unpacked rows, ``schema``'s per-scene arrays): the end of
+    the kinematic decoder's prior path (``model.decoder.kinematic_path`` from
+    ``longitudinal_accel``; a test holds the two equal). The speed along the heading
+    changes at the acceleration of the last snapshot against the one before (0 where a
+    step of them is unobserved) and is held at 0 once it gets there; the lateral speed
+    is held."""
+    state = np.asarray(data["agent_state"][:, -1], np.float64)  # (S, A, 6)
+    pos, vel, head = state[..., :2], state[..., 2:4], state[..., 4:6]
+    hn = np.linalg.norm(head, axis=-1, keepdims=True)
+    head = np.where(hn > 1e-6, head / np.maximum(hn, 1e-6), np.array([1.0, 0.0]))
+    side = np.stack([-head[..., 1], head[..., 0]], -1)
+    v, v_lat = np.sum(vel * head, -1), np.sum(vel * side, -1)
+    disp = np.asarray(data["agent_disp"], np.float64)  # (S, P, A, TAU, 2)
+    accel = np.zeros(v.shape)
+    if disp.shape[1] >= 2:
+        span = disp.shape[3] * STEP_S
+        snap = disp[:, -2:].sum(3) / span  # (S, 2, A, 2): mean velocity of each snapshot
+        acc = np.sum((snap[:, 1] - snap[:, 0]) * head, -1) / span
+        ok = np.asarray(data["agent_disp_valid"])[:, -2:].all((1, 3))
+        accel = np.where(ok, np.clip(acc, *ACCEL_RANGE), 0.0)
+    t = num_future * STEP_S
+    a = np.where(v > 0, accel, 0.0)
+    with np.errstate(divide="ignore"):
+        t_stop = np.where(a < 0, v / np.maximum(-a, 1e-6), np.inf)
+    tt = np.minimum(t, t_stop)
+    along = v * tt + 0.5 * a * tt**2
+    return pos + along[..., None] * head + (v_lat * t)[..., None] * side
+
+
+def unhindered(
+    data: dict[str, np.ndarray], num_future: int, junctions: bool = True, chunk: int = 64
+) -> np.ndarray:
+    """(S, A) bool: the road users observed now, with a heading, that have neither an
+    intersection lane piece (x in [``BEHIND_M``, reach], |y| <= ``JUNCTION_LATERAL_M``
+    in their frame; not looked for without ``junctions``) nor another agent observed now
+    (0 < x <= reach, |y| <= ``LANE_HALF_M``) ahead, reach = max(speed x the forecast's
+    span, ``REACH_MIN_M``)."""
+    state = np.asarray(data["agent_state"][:, -1], np.float64)  # (S, A, 6)
+    pos, vel, head = state[..., :2], state[..., 2:4], state[..., 4:6]
+    hn = np.linalg.norm(head, axis=-1)
+    head = head / np.maximum(hn, 1e-6)[..., None]
+    side = np.stack([-head[..., 1], head[..., 0]], -1)
+    reach = np.maximum(np.linalg.norm(vel, axis=-1) * num_future * STEP_S, REACH_MIN_M)
+    seen = np.asarray(data["agent_mask"]) & np.asarray(data["agent_valid"][:, -1])
+    road = np.isin(data["agent_type"], ROAD_USERS)
+    inter = np.asarray(data["lane_mask"]) & (data["lane_feat"][..., INTERSECTION_FEATURE] > 0.5)
+    inter &= junctions
+    junction = np.zeros(seen.shape, bool)
+    ahead = np.zeros(seen.shape, bool)
+    A = seen.shape[1]
+    for i in range(0, len(seen), chunk):  # (c, A, L, 2) at a time
+        sl = slice(i, i + chunk)
+        r = reach[sl, :, None]
+        rel = data["lane_coord"][sl, None] - pos[sl, :, None]  # (c, A, L, 2)
+        x = np.einsum("cald,cad->cal", rel, head[sl])
+        y = np.einsum("cald,cad->cal", rel, side[sl])
+        near = (x >= BEHIND_M) & (x <= r) & (np.abs(y) <= JUNCTION_LATERAL_M)
+        junction[sl] = (inter[sl, None] & near).any(-1)
+        rel = pos[sl, None] - pos[sl, :, None]  # (c, A, A, 2): j relative to i
+        x = np.einsum("cijd,cid->cij", rel, head[sl])
+        y = np.einsum("cijd,cid->cij", rel, side[sl])
+        other = seen[sl, None] & ~np.eye(A, dtype=bool)[None]
+        ahead[sl] = (other & (x > 0) & (x <= r) & (np.abs(y) <= LANE_HALF_M)).any(-1)
+    return seen & road & (hn > 1e-6) & ~junction & ~ahead
+
+
+def kinematic_anchor(data: dict[str, np.ndarray], num_future: int) -> Anchor:
+    """The anchor (S, A) of the model inputs of S scenes."""
+    return Anchor(kinematic_ends(data, num_future), unhindered(data, num_future))
+
+
+def anchor_for(how: str, data: dict[str, np.ndarray], num_future: int) -> Anchor | None:
+    """The anchor ``model.top_mode=how`` needs of these scenes, None where it needs none."""
+    return kinematic_anchor(data, num_future) if how == "kinematic" else None

@@ -1,0 +1,193 @@
+"""The kinematic anchor of the top mode (``model.top_mode=kinematic``): who is free of
+anything ahead that could stop it, and which mode such an agent gets first."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from hgcrn_jax.anchor import INTERSECTION_FEATURE, Anchor, kinematic_anchor, unhindered
+from hgcrn_jax.prediction import probabilities, rank_top_mode
+from hgcrn_jax.scenario import OBJECT_TYPES, STEP_S
+
+P, TAU, F = 2, 5, 60
+
+
+def scene(agents, lanes=(), accel=None) -> dict[str, np.ndarray]:
+    """One scene's model inputs: agents (x, y, heading (rad), speed, type), each at a
+    steady speed over its history (or changing it at ``accel[a]`` m/s^2 between the two
+    snapshots), lanes (x, y, is_intersection); a padded slot after each."""
+    A, L = len(agents) + 1, len(lanes) + 1
+    state = np.zeros((1, P, A, 6), np.float32)
+    disp = np.zeros((1, P, A, TAU, 2), np.float32)
+    kind = np.zeros((1, A), np.int8)
+    for a, (x, y, yaw, v, typ) in enumerate(agents):
+        h = np.array([np.cos(yaw), np.sin(yaw)])
+        dv = (accel or {}).get(a, 0.0) * TAU * STEP_S
+        state[0, :, a] = [x, y, *(v * h), *h]
+        disp[0, 0, a] = (v - dv) * STEP_S * h  # the snapshot before, dv slower
+        disp[0, 1, a] = v * STEP_S * h
+        kind[0, a] = OBJECT_TYPES.index(typ)
+    mask = np.arange(A) < len(agents)
+    feat = np.zeros((1, L, 8), np.float32)
+    coord = np.zeros((1, L, 2), np.float32)
+    for i, (x, y, inter) in enumerate(lanes):
+        coord[0, i] = x, y
+        feat[0, i, INTERSECTION_FEATURE] = float(inter)
+    return {
+        "agent_state": state,
+        "agent_disp": disp,
+        "agent_disp_valid": np.broadcast_to(mask[None, None, :, None], (1, P, A, TAU)).copy(),
+        "agent_valid": np.broadcast_to(mask[None, None], (1, P, A)).copy(),
+        "agent_mask": mask[None],
+        "agent_type": kind,
+        "lane_coord": coord,
+        "lane_feat": feat,
+        "lane_mask": (np.arange(L) < len(lanes))[None],
+    }
+
+
+ROAD = [(x, 0.0, False) for x in range(-20, 200, 6)]
+
+
+def test_only_road_users_with_nothing_ahead_in_their_reach_are_free():
+    data = scene(
+        [
+            (0.0, 0.0, 0.0, 10.0, "vehicle"),  # 0: free, the road clear for its 60 m
+            (0.0, 40.0, 0.0, 10.0, "vehicle"),  # 1: a car 30 m ahead in its lane
+            (30.0, 40.5, 0.0, 0.0, "vehicle"),  # 2: 1's leader, standing: free
+            (0.0, 80.0, 0.0, 10.0, "vehicle"),  # 3: a junction piece 50 m ahead
+            (0.0, 120.0, 0.0, 5.0, "vehicle"),  # 4: a junction 50 m ahead, beyond its 30 m
+            (0.0, 160.0, 0.0, 10.0, "vehicle"),  # 5: a junction piece behind it
+            (0.0, 200.0, 0.0, 1.5, "pedestrian"),  # 6: not a road user
+            (0.0, 240.0, 0.0, 10.0, "vehicle"),  # 7: a car 70 m ahead, beyond its reach
+            (70.0, 243.0, 0.0, 10.0, "vehicle"),  # 8: free (7 is behind it)
+        ],
+        lanes=[
+            (50.0, 80.0, True),
+            (50.0, 120.0, True),
+            (-20.0, 160.0, True),
+            (50.0, 40.0, False),
+        ],
+    )
+    free = unhindered(data, F)[0]
+    assert free.tolist() == [True, False, True, False, True, True, False, True, True, False]
+
+
+def test_a_junction_or_a_car_beside_the_lane_does_not_hinder():
+    lateral = scene(
+        [(0.0, 0.0, 0.0, 10.0, "vehicle"), (20.0, 3.5, 0.0, 10.0, "vehicle")],
+        lanes=[(40.0, -12.0, True)],  # a junction piece 12 m to the side: beyond 10 m
+    )
+    assert unhindered(lateral, F)[0].tolist() == [True, True, False]
+
+
+def test_the_anchor_is_the_constant_acceleration_endpoint():
+    data = scene(
+        [(0.0, 0.0, 0.0, 10.0, "vehicle"), (0.0, 20.0, np.pi / 2, 8.0, "vehicle")],
+        accel={1: -2.0},
+    )
+    anchor = kinematic_anchor(data, F)
+    np.testing.assert_allclose(anchor.end[0, 0], [60.0, 0.0], atol=1e-3)
+    # braking at 2 m/s^2 from 8 m/s: it stops 16 m on
+    np.testing.assert_allclose(anchor.end[0, 1], [0.0, 36.0], atol=1e-3)
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    yaw=st.floats(-np.pi, np.pi),
+    shift=st.tuples(st.floats(-500, 500), st.floats(-500, 500)),
+)
+def test_who_is_free_does_not_depend_on_the_frame(yaw, shift):
+    """Rotating and shifting the whole scene moves nothing relative to anything else."""
+    agents = [
+        (0.0, 0.0, 0.0, 10.0, "vehicle"),
+        (0.0, 40.0, 0.0, 10.0, "vehicle"),
+        (30.0, 40.5, 0.0, 0.0, "vehicle"),
+        (0.0, 80.0, 0.3, 12.0, "vehicle"),
+    ]
+    lanes = [(50.0, 80.0 + 50 * np.tan(0.3), True), (10.0, 0.0, False)]
+    c, s = np.cos(yaw), np.sin(yaw)
+
+    def move(x, y):
+        return c * x - s * y + shift[0], s * x + c * y + shift[1]
+
+    moved = scene(
+        [(*move(x, y), h + yaw, v, t) for x, y, h, v, t in agents],
+        [(*move(x, y), j) for x, y, j in lanes],
+    )
+    base = unhindered(scene(agents, lanes), F)
+    assert base[0].tolist() == [True, False, True, False, False]
+    np.testing.assert_array_equal(unhindered(moved, F), base)
+
+
+def _modes() -> np.ndarray:
+    """(2, 3, F, 2): two agents' three straight modes ending 30, 45 and 60 m ahead."""
+    t = np.arange(1, F + 1) / F
+    ends = np.array([30.0, 45.0, 60.0])
+    one = np.stack([ends[:, None] * t[None], np.zeros((3, F))], -1)
+    return np.stack([one, one])
+
+
+def test_a_free_agent_gets_the_mode_nearest_its_kinematics_first():
+    traj = _modes()
+    probs = np.array([[0.5, 0.3, 0.2], [0.45, 0.35, 0.2]])
+    anchor = Anchor(end=np.array([[60.0, 0.0], [60.0, 0.0]]), free=np.array([True, False]))
+    ranked = rank_top_mode(traj, probs, "kinematic", anchor=anchor)
+    assert ranked[0].argmax() == 2  # free: the mode that ends where CV does
+    np.testing.assert_allclose(ranked[0], [0.2, 0.3, 0.5])  # two probabilities swapped
+    # hindered: the learnt ranking (the central mode under these probabilities)
+    np.testing.assert_array_equal(ranked[1], rank_top_mode(traj, probs, "expected_error")[1])
+    assert ranked[1].argmax() == 1
+    # softmax and the calibrated ranking path give the same choice
+    scores = np.log(probs)
+    assert probabilities(traj, scores, 1.0, "kinematic", None, anchor)[0].argmax() == 2
+    with pytest.raises(ValueError, match="kinematic needs"):
+        rank_top_mode(traj, probs, "kinematic")
+
+
+def test_the_kinematic_ranking_follows_a_braking_cars_stop_point():
+    data = scene([(0.0, 0.0, 0.0, 10.0, "vehicle")], ROAD, accel={0: -2.5})  # stops at 20 m
+    anchor = kinematic_anchor(data, F).take((0, slice(0, 1)))
+    traj = _modes()[:1]  # (1, 3, F, 2)
+    traj = np.concatenate([traj, traj[:, :1] * (20.0 / 30.0)], 1)  # a fourth ends at 20 m
+    probs = np.array([[0.1, 0.2, 0.6, 0.1]])
+    assert anchor.free.tolist() == [True]
+    assert rank_top_mode(traj, probs, "kinematic", anchor=anchor)[0].argmax() == 3
+
+
+@settings(max_examples=20, deadline=None)
+@given(
+    st.lists(
+        st.tuples(
+            st.floats(-50, 50),  # x
+            st.floats(-50, 50),  # y
+            st.floats(-np.pi, np.pi),  # heading
+            # speed, backwards too; not within 0.1 m/s of 0, where float32 rounding
+            # decides whether the acceleration applies (it does only moving forwards)
+            st.floats(-2.0, 25.0).filter(lambda v: abs(v) > 0.1),
+            st.floats(-10.0, 6.0),  # acceleration (beyond the clip both ways)
+            st.floats(-2.0, 2.0),  # lateral speed
+        ),
+        min_size=1,
+        max_size=4,
+    ),
+    st.integers(0, 3),
+)
+def test_the_anchor_is_where_the_kinematic_decoders_prior_path_ends(agents, unseen):
+    """The numpy endpoint (what an artifact ranks with) is the model's own prior path's
+    (``model.follow.kinematic_paths``, from ``decoder.kinematic_path``)."""
+    from hgcrn_jax.model.follow import kinematic_paths
+
+    data = scene(
+        [(x, y, yaw, v, "vehicle") for x, y, yaw, v, _, _ in agents],
+        accel={i: a for i, (*_, a, _) in enumerate(agents)},
+    )
+    for i, (_, _, yaw, _, _, lat) in enumerate(agents):  # a sideways drift beside the heading
+        data["agent_state"][0, :, i, 2:4] += lat * np.array([-np.sin(yaw), np.cos(yaw)])
+    if unseen < len(agents):  # a step of one agent's history unobserved: no acceleration
+        data["agent_disp_valid"][0, 0, unseen, 2] = False
+    want = np.asarray(kinematic_paths(data, F))[..., -1, :]
+    np.testing.assert_allclose(kinematic_anchor(data, F).end, want, atol=2e-3, rtol=1e-5)
