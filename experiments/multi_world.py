@@ -31,13 +31,17 @@ from hgcrn_jax.scoring import evaluate, load_data
 from hgcrn_jax.world_metrics import COLLISION_THRESHOLD, WORLD_COLUMNS
 from hgcrn_jax.worlds import score_worlds
 
-MARGINAL, JOINT = quality.DEFAULT_ROW, "worlds"
+# the marginal model: the default recipe's network with the single-agent ranking the joint
+# rows share (model.top_mode=expected_error; the worlds never read that ranking, only the
+# focal minFDE@1 target does)
+MARGINAL, JOINT = "kinematic", "worlds"
 # the joint decoder's rows: the track's recipe, and the same with each agent's own best mode
 # trained beside its world's (train.lambda_marginal)
 JOINTS = {
     JOINT: "joint decoder (worlds)",
     "worlds_marginal": "joint decoder + own modes",
     "worlds_collision": "joint decoder + own modes + collision term",
+    "worlds_yield": "joint decoder + own modes, giving way at conflicts",
 }
 WORLDS_FILE = "eval_worlds.json"
 SPLITS = ("val", "test")
@@ -63,7 +67,8 @@ def run_worlds(row: str, seed: int, data: Path, runs: Path) -> dict:
     single = quality.run_one(row, seed, data, runs, log=lambda *_: None)
     follow = quality.row_config(row, seed).model.follow
     run = quality.run_folder(runs, row, seed)
-    done = run / WORLDS_FILE
+    own = f"_{row}" if row in quality.SCORED_ON else ""  # in a folder another row trained
+    done = run / WORLDS_FILE.replace(".json", f"{own}.json")
     res = json.loads(done.read_text()) if done.is_file() else {}
     if res.get("follow", "none") != follow:  # scored before model.follow, or with another
         res = {"row": row, "seed": seed, "follow": follow}

@@ -95,10 +95,10 @@ STEPS: list[tuple[str, str, str] | tuple[str, str, str, str]] = [
     (
         "worlds",
         "model.decoder=worlds train.wta=scene model.follow=world",
-        "kinematic_rank + one score per world from a scene-level head, joint"
+        "kinematic + one score per world from a scene-level head, joint"
         " winner-takes-all, each mode behind its leader's mode of the same world (the"
         " multi-agent track)",
-        "kinematic_rank",
+        "kinematic",
     ),
     (
         "worlds_marginal",
@@ -113,6 +113,13 @@ STEPS: list[tuple[str, str, str] | tuple[str, str, str, str]] = [
         " them apart (train.lambda_collision=1)",
     ),
     (
+        "worlds_yield",
+        "model.follow=yield",
+        "worlds_marginal + in each world the road users give way where two agents come"
+        " within 1.2 m at a step (model.follow=yield)",
+        "worlds_marginal",
+    ),
+    (
         "road_all",
         "train.road_lanes=all",
         "top_mode + the on-road term against every lane piece of the crop, not the reachable",
@@ -120,9 +127,10 @@ STEPS: list[tuple[str, str, str] | tuple[str, str, str, str]] = [
     ),
 ]
 DEFAULT_ROW = "kinematic_rank"  # the default recipe: what `make train` trains
-# rows whose change is a prediction-time choice only (model.top_mode): the same training
-# as the row named, so they score that row's runs (``run_folder``)
-SCORED_ON = {"kinematic_rank": "kinematic"}
+# rows whose change is a prediction-time choice only (model.top_mode, model.follow): the
+# same gradient steps as the row named, so they score that row's runs (``run_folder``);
+# model.follow also enters training's validation, so they keep that row's best checkpoint
+SCORED_ON = {"kinematic_rank": "kinematic", "worlds_yield": "worlds_marginal"}
 # rows of the default recipe trained on another mix of the simulator (``simulate --mix``,
 # ``data_prep/sim/catalog.py``: MIXES): row -> mix
 DATA_ROWS = {"free_roads": "free_roads"}

@@ -12,10 +12,12 @@ from hypothesis import strategies as st
 from hgcrn_jax.model.follow import (
     FOLLOW_GAP,
     LANE_HALF_WIDTH,
+    YIELD_GAP,
     clamp_behind,
     find_leaders,
     follow,
     kinematic_paths,
+    retime,
 )
 from hgcrn_jax.scenario import OBJECT_TYPES, STEP_S
 
@@ -186,3 +188,53 @@ def test_a_trained_model_keeps_every_mode_behind_a_slower_leader(trained_run, ti
     assert not gaps["none"][1]
     res = evaluate(trained_run, tiny_processed / "val", log=lambda _: None, follow="none")
     assert res["follow"] == "none"
+
+
+def _closest(a: np.ndarray, b: np.ndarray) -> float:
+    """Least distance (m) of two paths (F, 2) at the same step."""
+    return float(np.linalg.norm(a - b, axis=-1).min())
+
+
+def test_retimed_paths_are_the_same_path_driven_slower():
+    path = cv(0, 0, 10)
+    out = np.asarray(retime(jnp.asarray(path), jnp.zeros(2), jnp.asarray([1.0, 0.5, 0.0])))
+    np.testing.assert_allclose(out[0], path, atol=1e-4)
+    np.testing.assert_allclose(out[1], cv(0, 0, 5), atol=1e-4)  # half the pace, same line
+    np.testing.assert_allclose(out[2], 0.0)  # standing where it is
+
+
+def test_at_a_crossing_the_car_with_the_other_squarely_ahead_gives_way():
+    """Two cars meet at the origin in 3 s: one from the west at 10 m/s, one from the south
+    at 10 m/s whose path is aimed a little off the other's; the first has the other more
+    squarely ahead and slows until the two stay YIELD_GAP apart; the second drives on. A
+    pedestrian walking beside a car on the pavement changes nothing."""
+    batch = scene(
+        [
+            (-30.0, 0.0, 0.0, 10.0, "vehicle"),
+            (0.5, -30.0, np.pi / 2, 10.0, "vehicle"),
+            (0.0, 20.0, 0.0, 1.0, "pedestrian"),
+            (0.0, 21.0, 0.0, 1.0, "pedestrian"),
+        ]
+    )
+    east, north = cv(-30, 0, 10), cv(0.5, -30, 0, 10)
+    walk, walk2 = cv(0, 20, 1), cv(0, 21, 1)
+    traj = forecast([[east, east], [north, north], [walk, walk], [walk2, walk2]])
+    assert _closest(east, north) < 1.0  # the worlds as drawn collide
+    out = np.asarray(follow(traj, batch, "yield"))
+    for k in range(K):
+        assert _closest(out[0, 0, k], out[0, 1, k]) >= YIELD_GAP - 1e-3
+        np.testing.assert_allclose(out[0, 1, k], north)  # it had the right of way
+        assert out[0, 0, k, -1, 0] < east[-1, 0]  # the other slowed on its own line
+        np.testing.assert_allclose(out[0, 0, k, :, 1], 0.0, atol=1e-4)
+    np.testing.assert_array_equal(out[0, 2:], traj[0, 2:])  # the walkers walk together
+    assert np.array_equal(np.asarray(follow(traj, batch, "world")), traj)  # no leader here
+
+
+def test_a_car_gives_way_to_a_pedestrian_crossing_its_path():
+    batch = scene([(-20.0, 0.0, 0.0, 10.0, "vehicle"), (0.0, -3.0, np.pi / 2, 1.5, "pedestrian")])
+    car, walker = cv(-20, 0, 10), cv(0, -3, 0, 1.5)
+    assert _closest(car, walker) < 1.0
+    traj = forecast([[car] * K, [walker] * K])
+    out = np.asarray(follow(traj, batch, "yield"))
+    assert _closest(out[0, 0, 0], walker) >= YIELD_GAP - 1e-3
+    np.testing.assert_array_equal(out[0, 1], traj[0, 1])  # it does not give way

@@ -102,7 +102,7 @@ class GraphConfig:
 CHOICES: dict[str, tuple[str, ...]] = {
     "model.norm": ("nodes", "all", "none"),
     "model.top_mode": ("expected_error", "kinematic", "probability"),
-    "model.follow": ("kinematic", "world", "none"),
+    "model.follow": ("kinematic", "world", "yield", "none"),
     "model.dtype": ("float32", "bfloat16"),
     "train.score_loss": ("max_margin", "cross_entropy"),
     "train.loss_agents": ("dynamic", "all"),
@@ -269,7 +269,9 @@ class ModelConfig:
             for all.
         follow: what holds each road user's modes behind the car ahead of it in its lane
             (``model.follow``): kinematic (that car's constant-acceleration path), world
-            (its own mode k, for the multi-agent track's worlds) or none. Applied to the
+            (its own mode k, for the multi-agent track's worlds), yield (world, and in
+            each world the road users give way where two agents come within 1.2 m at a
+            step) or none. Applied to the
             forecast after the decoder, at prediction time (training's validation
             included): the gradient steps are the same for all.
         dtype: compute dtype of the encoder (``model.precision``): bfloat16 runs its

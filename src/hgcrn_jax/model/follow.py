@@ -17,6 +17,9 @@ follower's own current position. ``follow`` says what the leader does:
 - ``world``: its own mode k, for mode k of the follower (the multi-agent track, where
   world k is mode k of every agent), in ``WORLD_PASSES`` passes so that a chain of
   followers settles;
+- ``yield``: ``world``, and then in each world the road users give way where two agents'
+  paths come within ``YIELD_GAP`` of each other at the same step (``give_way``): crossings
+  and merges, which no lane's leader covers;
 - ``none``: the decoder's forecast as it is.
 
 A clamped point moves back along the leader's heading only, so a mode that leaves the
@@ -40,12 +43,18 @@ from hgcrn_jax.model.decoder import (
 from hgcrn_jax.model.graph_batch import COORD_SCALE
 from hgcrn_jax.scenario import ROAD_USERS, STEP_S
 
-FOLLOWS = ("kinematic", "world", "none")
+FOLLOWS = ("kinematic", "world", "yield", "none")
 FOLLOW_GAP = 6.0  # m centre to centre: a car length (4.6 m) and a 1.4 m margin
 LANE_HALF_WIDTH = 1.75  # m: half a 3.5 m lane, either side of the leader's path
 ALIGN_LATERAL = 1.0  # m: a leader's centre at most this far from its follower's heading line
 ALIGN_ANGLE_DEG = 30.0  # a leader heads within this of its follower
 WORLD_PASSES = 3
+# m centre to centre at the same step: a conflict to give way at (the multi-agent track's
+# collision threshold, 1 m, and a margin)
+YIELD_GAP = 1.2
+YIELD_RATES = tuple(round(1.0 - 0.05 * i, 2) for i in range(1, 21))  # 0.95 .. 0: slower
+
+YIELD_PASSES = 2
 
 
 def _cross(a: jax.Array, b: jax.Array) -> jax.Array:
@@ -104,6 +113,57 @@ def clamp_behind(
     return traj - excess[..., None] * h
 
 
+def retime(traj: jax.Array, start: jax.Array, rates: jax.Array) -> jax.Array:
+    """traj (..., F, 2) a path from ``start`` (..., 2), rates (R,) -> (..., R, F, 2): the
+    same path driven at each rate x its own pace (0: standing at the start), linear
+    between the steps."""
+    F = traj.shape[-2]
+    path = jnp.concatenate([start[..., None, :], traj], -2)  # (..., F + 1, 2); 0: now
+    s = rates[:, None] * jnp.arange(1, F + 1, dtype=traj.dtype)  # (R, F) steps along it
+    lo = jnp.floor(s).astype(jnp.int32)
+    w = (s - lo)[..., None]
+    hi = jnp.minimum(lo + 1, F)
+    return path[..., lo, :] * (1 - w) + path[..., hi, :] * w
+
+
+def give_way(traj: jax.Array, pos: jax.Array, road: jax.Array, ok: jax.Array) -> jax.Array:
+    """traj (B, A, K, F, 2) where mode k of every agent is world k, pos (B, A, 2) where
+    each is now, road (B, A) the road users, ok (B, A) the agents observed now -> traj
+    with, in each world, every road user that conflicts with another agent (their
+    centres within ``YIELD_GAP`` at a step) and has it more squarely ahead at the step
+    of closest approach (or the other is no road user: a pedestrian does not give way)
+    slowed along its own path: the fastest of ``YIELD_RATES`` clear of the nearest
+    agent it gives way to, the one that keeps farthest from it where none is clear."""
+    x = jnp.swapaxes(traj, 1, 2)  # (B, K, A, F, 2)
+    B, K, A, F, _ = x.shape
+    d2 = jnp.sum((x[:, :, :, None] - x[:, :, None]) ** 2, -1)  # (B, K, i, j, F)
+    both = ok[:, None, :, None] & ok[:, None, None, :] & ~jnp.eye(A, dtype=bool)
+    t = jnp.argmin(d2, -1)  # (B, K, i, j) the step of closest approach
+    conflict = both & (jnp.min(d2, -1) < YIELD_GAP**2)
+    prev = jnp.concatenate([jnp.broadcast_to(pos[:, None, :, None], (B, K, A, 1, 2)), x], 3)
+    motion = x - prev[..., :-1, :]  # (B, K, A, F, 2) each step's motion
+    at = lambda v: jnp.take_along_axis(v[:, :, :, None], t[..., None, None], 4)[..., 0, :]  # noqa: E731
+    here, there = at(x), jnp.swapaxes(at(x), 2, 3)  # (B, K, i, j, 2) i's, j's point at t
+    head = at(motion)
+    unit = lambda v: v / jnp.maximum(jnp.linalg.norm(v, axis=-1, keepdims=True), 1e-6)  # noqa: E731
+    cos = jnp.sum(unit(head) * unit(there - here), -1)  # (B, K, i, j): j ahead of i
+    cos_t = jnp.swapaxes(cos, 2, 3)
+    first = jnp.arange(A)[:, None] > jnp.arange(A)[None, :]  # ties: the later slot
+    squarely = (cos > cos_t) | ((cos == cos_t) & first)
+    gives = conflict & road[:, None, :, None] & (~road[:, None, None, :] | squarely)
+    near = jnp.argmin(jnp.where(gives, jnp.min(d2, -1), jnp.inf), -1)  # (B, K, i)
+    must = jnp.any(gives, -1)
+    other = jnp.take_along_axis(x, near[..., None, None], 2)  # (B, K, A, F, 2)
+    rates = jnp.asarray(YIELD_RATES, x.dtype)
+    start = jnp.broadcast_to(pos[:, None], (B, K, A, 2))
+    slow = retime(x, start, rates)  # (B, K, A, R, F, 2)
+    gap2 = jnp.min(jnp.sum((slow - other[:, :, :, None]) ** 2, -1), -1)  # (B, K, A, R)
+    clear = gap2 >= YIELD_GAP**2
+    key = jnp.where(clear, 2.0 + rates, gap2 / (gap2 + 1.0))  # clear and fastest first
+    pick = jnp.take_along_axis(slow, jnp.argmax(key, -1)[..., None, None, None], 3)[:, :, :, 0]
+    return jnp.swapaxes(jnp.where(must[..., None, None], pick, x), 1, 2)
+
+
 def follow(traj: jax.Array, batch: dict[str, jax.Array], how: str) -> jax.Array:
     """The forecast (B, A, K, F, 2) of a packed batch's agent slots, each road user's
     modes held behind its leader (``how``: one of ``FOLLOWS``)."""
@@ -131,4 +191,7 @@ def follow(traj: jax.Array, batch: dict[str, jax.Array], how: str) -> jax.Array:
         return jnp.where(keep, clamp_behind(traj, pos, path, lead_head), traj)
     for _ in range(WORLD_PASSES):  # world k: behind the leader's own mode k
         traj = jnp.where(keep, clamp_behind(traj, pos, of_leader(traj), lead_head), traj)
+    if how == "yield":
+        for _ in range(YIELD_PASSES):
+            traj = give_way(traj, pos, road, seen)
     return traj
