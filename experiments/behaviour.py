@@ -24,6 +24,7 @@ from experiments.harness import add_shared, parser, write_results
 from experiments.quality import DEFAULT_ROW, row_config, run_folder
 from hgcrn_jax import behaviour as bh
 from hgcrn_jax.checkpoints import quiet_checkpoint_logs
+from hgcrn_jax.config import CHOICES
 from hgcrn_jax.errors import UserError
 
 REFERENCE = "constant velocity (reference)"
@@ -41,6 +42,7 @@ def forecasters(
     unfollowed: bool = False,
     learnt: bool = False,
     top_mode: dict[Path, str] | None = None,
+    shipped_top_mode: str | None = None,
 ) -> list[tuple[str, object]]:
     """(label, forecast(scenario, lane_map)) of constant velocity and each model, ranked by
     ``top_mode[run]`` where given (its own ``model.top_mode`` elsewhere); with
@@ -50,7 +52,10 @@ def forecasters(
 
     how = top_mode or {}
     out = [(REFERENCE, bh.constant_velocity_forecasts)]
-    named = ([(SHIPPED, Forecaster.pretrained)] if shipped else []) + [
+    ship = lambda follow=None, top=shipped_top_mode: Forecaster.pretrained(  # noqa: E731
+        follow=follow, top_mode=top
+    )
+    named = ([(SHIPPED, ship)] if shipped else []) + [
         (
             str(r),
             lambda follow=None, top=how.get(r), r=r: Forecaster.from_run(
@@ -136,6 +141,13 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument("--no-shipped", action="store_true", help="leave out the shipped model")
     ap.add_argument(
+        "--top-mode",
+        choices=CHOICES["model.top_mode"],
+        default=None,
+        help="rank every model's top mode so (default: the default recipe's runs as its "
+        "row says, every other model by its own model.top_mode)",
+    )
+    ap.add_argument(
         "--learnt-rank",
         action="store_true",
         help="also measure each model with model.top_mode=expected_error (the top mode by "
@@ -159,7 +171,8 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     runs = [r for r in DEFAULT_RUNS if r.is_dir()] if args.runs is None else args.runs
     # the default recipe's runs ranked as its row says, whoever names them
-    top_mode = {r: DEFAULT_TOP_MODE for r in runs if r in DEFAULT_RUNS}
+    top_mode = {r: args.top_mode or DEFAULT_TOP_MODE for r in runs if r in DEFAULT_RUNS}
+    top_mode.update({r: args.top_mode for r in runs if args.top_mode and r not in top_mode})
     cases = bh.suite()
     try:
         if args.scenes is not None:
@@ -168,7 +181,12 @@ def main(argv: list[str] | None = None) -> int:
             for c in cases:
                 av2.write_scenario_dir(c.scenario, c.lane_map, args.scenes)
         models = forecasters(
-            runs, not args.no_shipped, args.without_follow, args.learnt_rank, top_mode
+            runs,
+            not args.no_shipped,
+            args.without_follow,
+            args.learnt_rank,
+            top_mode,
+            args.top_mode,
         )
         rows = []
         for label, forecast in models:
@@ -192,6 +210,7 @@ def main(argv: list[str] | None = None) -> int:
         "`python -m experiments.behaviour"
         + (" --no-shipped" if args.no_shipped else "")
         + (" --without-follow" if args.without_follow else "")
+        + (f" --top-mode {args.top_mode}" if args.top_mode else "")
         + (" --learnt-rank" if args.learnt_rank else "")
         + (" --runs " + " ".join(map(str, runs)) if runs else "")
         + "` (`make behaviour`). The scenes and checks are `hgcrn_jax.behaviour` "
