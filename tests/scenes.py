@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from hgcrn_jax.scenario import LaneMap, LaneSegment, Scenario
+from hgcrn_jax.anchor import INTERSECTION_FEATURE
+from hgcrn_jax.schema import LANE_FEAT_DIM
+from hgcrn_jax.scenario import OBJECT_TYPES, STEP_S, LaneMap, LaneSegment, Scenario
 
 
 def lane(lid, pts, succ=(), pred=(), left=None, right=None, inter=False, ltype="VEHICLE"):
@@ -73,3 +75,38 @@ def moving_agents(starts, speeds, heading=0.0, T=110) -> np.ndarray:
     t = np.arange(T) * 0.1
     u = np.array([np.cos(heading), np.sin(heading)])
     return np.stack([np.asarray(s, float) + (v * t)[:, None] * u for s, v in zip(starts, speeds)])
+
+
+def model_inputs(agents, lanes=(), accel=None, P: int = 2, TAU: int = 5) -> dict[str, np.ndarray]:
+    """One scene's model inputs (a batch of one) from agents (x, y, heading (rad), speed,
+    type), each at a steady speed over its history (or changing it at ``accel[a]`` m/s^2
+    between the last two snapshots), and lanes (x, y, is_intersection); a padded slot
+    after the agents and after the lanes."""
+    A, L = len(agents) + 1, len(lanes) + 1
+    state = np.zeros((1, P, A, 6), np.float32)
+    disp = np.zeros((1, P, A, TAU, 2), np.float32)
+    kind = np.zeros((1, A), np.int8)
+    for a, (x, y, yaw, v, typ) in enumerate(agents):
+        h = np.array([np.cos(yaw), np.sin(yaw)])
+        dv = (accel or {}).get(a, 0.0) * TAU * STEP_S
+        state[0, :, a] = [x, y, *(v * h), *h]
+        disp[0, :, a] = v * STEP_S * h
+        disp[0, -2, a] = (v - dv) * STEP_S * h  # the snapshot before, dv slower
+        kind[0, a] = OBJECT_TYPES.index(typ)
+    mask = np.arange(A) < len(agents)
+    feat = np.zeros((1, L, LANE_FEAT_DIM), np.float32)
+    coord = np.zeros((1, L, 2), np.float32)
+    for i, (x, y, inter) in enumerate(lanes):
+        coord[0, i] = x, y
+        feat[0, i, INTERSECTION_FEATURE] = float(inter)
+    return {
+        "agent_state": state,
+        "agent_disp": disp,
+        "agent_disp_valid": np.broadcast_to(mask[None, None, :, None], (1, P, A, TAU)).copy(),
+        "agent_valid": np.broadcast_to(mask[None, None], (1, P, A)).copy(),
+        "agent_mask": mask[None],
+        "agent_type": kind,
+        "lane_coord": coord,
+        "lane_feat": feat,
+        "lane_mask": (np.arange(L) < len(lanes))[None],
+    }

@@ -7,46 +7,12 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from scenes import model_inputs as scene
 
-from hgcrn_jax.anchor import INTERSECTION_FEATURE, Anchor, kinematic_anchor, unhindered
+from hgcrn_jax.anchor import Anchor, kinematic_anchor, unhindered
 from hgcrn_jax.prediction import probabilities, rank_top_mode
-from hgcrn_jax.scenario import OBJECT_TYPES, STEP_S
 
-P, TAU, F = 2, 5, 60
-
-
-def scene(agents, lanes=(), accel=None) -> dict[str, np.ndarray]:
-    """One scene's model inputs: agents (x, y, heading (rad), speed, type), each at a
-    steady speed over its history (or changing it at ``accel[a]`` m/s^2 between the two
-    snapshots), lanes (x, y, is_intersection); a padded slot after each."""
-    A, L = len(agents) + 1, len(lanes) + 1
-    state = np.zeros((1, P, A, 6), np.float32)
-    disp = np.zeros((1, P, A, TAU, 2), np.float32)
-    kind = np.zeros((1, A), np.int8)
-    for a, (x, y, yaw, v, typ) in enumerate(agents):
-        h = np.array([np.cos(yaw), np.sin(yaw)])
-        dv = (accel or {}).get(a, 0.0) * TAU * STEP_S
-        state[0, :, a] = [x, y, *(v * h), *h]
-        disp[0, 0, a] = (v - dv) * STEP_S * h  # the snapshot before, dv slower
-        disp[0, 1, a] = v * STEP_S * h
-        kind[0, a] = OBJECT_TYPES.index(typ)
-    mask = np.arange(A) < len(agents)
-    feat = np.zeros((1, L, 8), np.float32)
-    coord = np.zeros((1, L, 2), np.float32)
-    for i, (x, y, inter) in enumerate(lanes):
-        coord[0, i] = x, y
-        feat[0, i, INTERSECTION_FEATURE] = float(inter)
-    return {
-        "agent_state": state,
-        "agent_disp": disp,
-        "agent_disp_valid": np.broadcast_to(mask[None, None, :, None], (1, P, A, TAU)).copy(),
-        "agent_valid": np.broadcast_to(mask[None, None], (1, P, A)).copy(),
-        "agent_mask": mask[None],
-        "agent_type": kind,
-        "lane_coord": coord,
-        "lane_feat": feat,
-        "lane_mask": (np.arange(L) < len(lanes))[None],
-    }
+F = 60
 
 
 ROAD = [(x, 0.0, False) for x in range(-20, 200, 6)]

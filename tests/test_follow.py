@@ -8,6 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from scenes import model_inputs
 
 from hgcrn_jax.model.follow import (
     FOLLOW_GAP,
@@ -19,7 +20,7 @@ from hgcrn_jax.model.follow import (
     kinematic_paths,
     retime,
 )
-from hgcrn_jax.scenario import OBJECT_TYPES, STEP_S
+from hgcrn_jax.scenario import STEP_S
 
 P, TAU, F, K = 2, 5, 60, 2
 T = STEP_S * np.arange(1, F + 1)
@@ -28,24 +29,7 @@ T = STEP_S * np.arange(1, F + 1)
 def scene(agents: list[tuple[float, float, float, float, str]]) -> dict[str, np.ndarray]:
     """One scene's model inputs from (x, y, heading (rad), speed, type) per agent, each
     at a steady speed over its history; one padded slot after them."""
-    A = len(agents) + 1
-    state = np.zeros((1, P, A, 6), np.float32)
-    disp = np.zeros((1, P, A, TAU, 2), np.float32)
-    kind = np.zeros((1, A), np.int8)
-    for a, (x, y, yaw, v, typ) in enumerate(agents):
-        h = np.array([np.cos(yaw), np.sin(yaw)])
-        state[0, :, a] = [x, y, *(v * h), *h]
-        disp[0, :, a] = v * STEP_S * h
-        kind[0, a] = OBJECT_TYPES.index(typ)
-    mask = np.arange(A) < len(agents)
-    return {
-        "agent_state": state,
-        "agent_disp": disp,
-        "agent_disp_valid": np.broadcast_to(mask[None, None, :, None], (1, P, A, TAU)).copy(),
-        "agent_valid": np.broadcast_to(mask[None, None], (1, P, A)).copy(),
-        "agent_mask": mask[None],
-        "agent_type": kind,
-    }
+    return model_inputs(agents, P=P, TAU=TAU)
 
 
 def cv(x: float, y: float, vx: float, vy: float = 0.0) -> np.ndarray:
