@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 
 from hgcrn_jax.anchor import INTERSECTION_FEATURE
-from hgcrn_jax.schema import LANE_FEAT_DIM
 from hgcrn_jax.scenario import OBJECT_TYPES, STEP_S, LaneMap, LaneSegment, Scenario
+from hgcrn_jax.schema import LANE_FEAT_DIM
 
 
 def lane(lid, pts, succ=(), pred=(), left=None, right=None, inter=False, ltype="VEHICLE"):
