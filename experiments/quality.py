@@ -120,6 +120,12 @@ STEPS: list[tuple[str, str, str] | tuple[str, str, str, str]] = [
         "worlds_marginal",
     ),
     (
+        "worlds_yield_own",
+        "train.lambda_marginal=3",
+        "worlds_yield with each scored agent's own best mode weighed 3 x beside its"
+        " world's (train.lambda_marginal=3)",
+    ),
+    (
         "road_all",
         "train.road_lanes=all",
         "top_mode + the on-road term against every lane piece of the crop, not the reachable",
