@@ -45,7 +45,7 @@ def forecasters(
     shipped_top_mode: str | None = None,
 ) -> list[tuple[str, object]]:
     """(label, forecast(scenario, lane_map)) of constant velocity and each model, ranked by
-    ``top_mode[run]`` where given (its own ``model.top_mode`` elsewhere); with
+    ``top_mode[run]`` where given and not None (its own ``model.top_mode`` elsewhere); with
     ``unfollowed`` each model again with ``model.follow=none`` (the constraint's before),
     with ``learnt`` again with ``model.top_mode=expected_error`` (the anchor's before)."""
     from hgcrn_jax.api import Forecaster
@@ -170,9 +170,9 @@ def main(argv: list[str] | None = None) -> int:
     )
     args = ap.parse_args(argv)
     runs = [r for r in DEFAULT_RUNS if r.is_dir()] if args.runs is None else args.runs
-    # the default recipe's runs ranked as its row says, whoever names them
-    top_mode = {r: args.top_mode or DEFAULT_TOP_MODE for r in runs if r in DEFAULT_RUNS}
-    top_mode.update({r: args.top_mode for r in runs if args.top_mode and r not in top_mode})
+    # --top-mode, else the default recipe's runs ranked as its row says (whoever names
+    # them) and every other model by its own (None)
+    top_mode = {r: args.top_mode or (DEFAULT_TOP_MODE if r in DEFAULT_RUNS else None) for r in runs}
     cases = bh.suite()
     try:
         if args.scenes is not None:

@@ -4,6 +4,7 @@ is printed with its spread over the rounds.
 
     python -m experiments.bench_variants --a model.decoder=anchored --b model.decoder=lanes
         [--data data/processed/tiny] [--preset tiny] [--batch 32] [--steps 10] [--rounds 5]
+        [--name TABLE]
 
 Use ``--data`` preprocessed at ``--preset`` (the av2 preset needs its own shards).
 """
@@ -113,6 +114,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument("--a", nargs="+", required=True, help="--set overrides of side A")
     ap.add_argument("--b", nargs="+", required=True, help="--set overrides of side B")
+    ap.add_argument("--name", default=None, help="the table's name (variants_PRESET)")
     args = ap.parse_args(argv)
     base = override(preset(args.preset), [f"train.batch_size={args.batch}"])
     batches, single = val_batches(args.data, base, args.batch, args.steps)
@@ -126,7 +128,8 @@ def main(argv: list[str] | None = None) -> int:
         "preset": args.preset,
         "batch": args.batch,
     }
-    harness.write_table(f"variants_{args.preset}", rows, list(rows[0]), extra, args.out)
+    name = args.name or f"variants_{args.preset}"
+    harness.write_table(name, rows, list(rows[0]), extra, args.out)
     for row in rows:
         print(
             f"{row['variant']}: step {row['train step ms (median)']:.0f} ms, "

@@ -136,6 +136,7 @@ DEFAULT_ROW = "kinematic_rank"  # the default recipe: what `make train` trains
 # rows whose change is a prediction-time choice only (model.top_mode, model.follow): the
 # same gradient steps as the row named, so they score that row's runs (``run_folder``);
 # model.follow also enters training's validation, so they keep that row's best checkpoint
+# and its calibration
 SCORED_ON = {"kinematic_rank": "kinematic", "worlds_yield": "worlds_marginal"}
 # rows of the default recipe trained on another mix of the simulator (``simulate --mix``,
 # ``data_prep/sim/catalog.py``: MIXES): row -> mix
@@ -208,11 +209,11 @@ def run_one(name: str, seed: int, data: Path, runs: Path, log, real: Path | None
     """Train (or resume) one (row, seed) and evaluate it on val and test (and on the raw
     scenes of ``real``); a finished run is only re-scored where something is missing."""
     cfg = row_config(name, seed)
+    trained = row_config(SCORED_ON.get(name, name), seed)  # what the run folder trains
     run = run_folder(runs, name, seed)
     done = result_file(runs, name, seed)
     res = json.loads(done.read_text()) if done.is_file() else None
     if res is None:
-        trained = row_config(SCORED_ON.get(name, name), seed)  # what the folder trains
         train(trained, data, run, log=log)
         res = {"row": name, "seed": seed, "train_seconds": round(train_seconds(run), 1)}
         res["environment"] = read_environment(run)  # the versions behind its numbers
@@ -224,7 +225,7 @@ def run_one(name: str, seed: int, data: Path, runs: Path, log, real: Path | None
         # or calibrated and scored before the followers' constraint, or with another one
         stale = stale or res.get("follow", "none") != cfg.model.follow
         if stale:
-            recalibrate(run, data, follow=cfg.model.follow)
+            recalibrate(run, data, follow=trained.model.follow)
         # or ranked another way than the row's model.top_mode (a scored-on row's, or a
         # preset's default changed since its run was trained)
         stale = stale or res.get("top_mode", _trained_top_mode(run)) != cfg.model.top_mode
