@@ -874,3 +874,15 @@ def test_the_kinematic_anchor_experiment_ranks_as_the_library_and_free_agents_by
     assert free.argmax(-1).tolist() == [3]
     for p in (*top.values(), free):
         np.testing.assert_allclose(np.sort(p), np.sort(learnt))
+
+
+def test_the_ranking_benchmark_times_both_rankings_in_turns(trained_run, tmp_path):
+    from experiments.bench_ranking import main as bench_main
+
+    argv = ["--run-dir", str(trained_run), "--reps", "1", "--rounds", "2", "--out", str(tmp_path)]
+    assert bench_main(argv) == 0
+    res = json.loads((tmp_path / "ranking_cost.json").read_text())
+    assert [r["model.top_mode"] for r in res["rows"]] == ["expected_error", "kinematic"]
+    assert all(r["batch-1 ms (median over rounds)"] > 0 for r in res["rows"])
+    mean, std = res["time of kinematic over expected_error (mean, std over rounds)"]
+    assert mean > 0 and std >= 0
