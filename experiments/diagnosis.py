@@ -34,7 +34,11 @@ from pathlib import Path
 import numpy as np
 
 from experiments.harness import Arg, add_shared, parser, write_results
-from hgcrn_jax.anchor import anchor_for
+
+# what is ahead, as the kinematic ranking judges it (``hgcrn_jax.anchor``)
+from hgcrn_jax.anchor import BEHIND_M, INTERSECTION_FEATURE, anchor_for
+from hgcrn_jax.anchor import JUNCTION_LATERAL_M as REACH_LATERAL
+from hgcrn_jax.anchor import LANE_HALF_M as LANE_HALF
 from hgcrn_jax.checkpoints import quiet_checkpoint_logs
 from hgcrn_jax.cli import add_run_dir_arg
 from hgcrn_jax.errors import InputError, UserError
@@ -48,17 +52,13 @@ SPEED_CHANGE = 2.0  # m/s between now and the end of the 6 s: accelerates or slo
 TURN_DEG = 30.0  # degrees between the heading now and the last second's motion: a turn
 MIN_MOVE = 2.0  # metres in the last second for its direction to count
 JUNCTION_M = 30.0  # an intersection lane piece this near (and not behind): near a junction
-BEHIND_M = -5.0
 SPEED_BINS = (0.0, 1.0, 5.0, 10.0, 15.0, np.inf)  # m/s, the speed now
 STEADY_DV = 0.5  # m/s: the speed now within this of the speed 2 s before: a steady history
 STEADY_BACK = 20  # steps (2 s) back to the speed a steady history is compared with
-REACH_LATERAL = 10.0  # metres either side of the heading that count as "ahead"
 WITHIN = 0.10  # the behaviour suite's free-road tolerance on the distance covered
 MIN_STEADY_SPEED = 3.0  # m/s: the slowest steady agent the agents' table counts
-LANE_HALF = 2.5  # metres either side of an agent's heading: its lane, for an agent ahead
 AGENT_BINS = (3.0, 5.0, 10.0, 15.0, np.inf)  # m/s, the agents' table's speeds now
 CLASSES = ("cruise", "stop", "accelerate", "slow", "turn", "stand")
-INTERSECTION_FEATURE = 4  # lane_feat column (graph.lanes.LaneNodes.features)
 
 
 def final_speed(paths: np.ndarray) -> np.ndarray:
