@@ -260,20 +260,19 @@ class ModelConfig:
         remat: recompute each snapshot's activations in the backward pass (less memory
             for some more compute).
         top_mode: which mode gets the highest probability (the @1 forecast):
-            expected_error, the one nearest the others' endpoints on average under the
-            forecast's own probabilities (a minimum-Bayes-risk choice), or probability,
-            the most probable (the paper's), or kinematic: expected_error, except that a
-            road user with no junction and no other agent ahead within its reach gets
-            the mode nearest its own constant-acceleration endpoint (``anchor``). An
-            inference-time choice (``prediction.rank_top_mode``): training is the same
-            for all.
+            kinematic (the default): expected_error, except that a road user with no
+            junction and no other agent ahead within its reach gets the mode nearest
+            its own constant-acceleration endpoint (``anchor``); expected_error, the
+            one nearest the others' endpoints on average under the forecast's own
+            probabilities (a minimum-Bayes-risk choice); or probability, the most
+            probable (the paper's). An inference-time choice
+            (``prediction.rank_top_mode``): training is the same for all.
         follow: what holds each road user's modes behind the car ahead of it in its lane
             (``model.follow``): kinematic (that car's constant-acceleration path), world
             (its own mode k, for the multi-agent track's worlds), yield (world, and in
             each world the road users give way where two agents come within 1.2 m at a
-            step) or none. Applied to the
-            forecast after the decoder, at prediction time (training's validation
-            included): the gradient steps are the same for all.
+            step) or none. Applied to the forecast after the decoder, at prediction time
+            (training's validation included): the gradient steps are the same for all.
         dtype: compute dtype of the encoder (``model.precision``): bfloat16 runs its
             matmuls and activations in bf16; parameters, optimizer state, decoder and
             loss stay float32.

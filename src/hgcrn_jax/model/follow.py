@@ -53,7 +53,6 @@ WORLD_PASSES = 3
 # collision threshold, 1 m, and a margin)
 YIELD_GAP = 1.2
 YIELD_RATES = tuple(round(1.0 - 0.05 * i, 2) for i in range(1, 21))  # 0.95 .. 0: slower
-
 YIELD_PASSES = 2
 
 
