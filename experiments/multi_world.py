@@ -43,6 +43,7 @@ JOINTS = {
     "worlds_collision": "joint decoder + own modes + collision term",
     "worlds_yield": "joint decoder + own modes, giving way at conflicts",
     "worlds_yield_own": "joint decoder + own modes x 3, giving way at conflicts",
+    "worlds_yield_own2": "joint decoder + own modes x 2, giving way at conflicts",
 }
 WORLDS_FILE = "eval_worlds.json"
 SPLITS = ("val", "test")

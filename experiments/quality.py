@@ -126,6 +126,13 @@ STEPS: list[tuple[str, str, str] | tuple[str, str, str, str]] = [
         " world's (train.lambda_marginal=3)",
     ),
     (
+        "worlds_yield_own2",
+        "train.lambda_marginal=2",
+        "worlds_yield with each scored agent's own best mode weighed 2 x beside its"
+        " world's (train.lambda_marginal=2)",
+        "worlds_yield",
+    ),
+    (
         "road_all",
         "train.road_lanes=all",
         "top_mode + the on-road term against every lane piece of the crop, not the reachable",

@@ -808,7 +808,7 @@ def test_the_multi_world_table_checks_the_tracks_targets(tmp_path, monkeypatch):
     # rows (the marginal one and the joint ones) x seeds x splits, each with its row's
     # model.follow and without it
     evaluations = (1 + len(mw.JOINTS)) * 2 * 2 * 2
-    assert len(mw.JOINTS) == 5 and len(evaluated) == evaluations
+    assert len(mw.JOINTS) == 6 and len(evaluated) == evaluations
     assert {f for r, _, f in evaluated if r.startswith(mw.JOINT)} == {"world", "yield", "none"}
     marginal = mw.quality.run_folder(tmp_path, mw.MARGINAL, 0).name[: -len("-s0")]
     assert {f for r, _, f in evaluated if r.startswith(marginal)} == {"kinematic", "none"}
