@@ -235,7 +235,7 @@ def run_one(name: str, seed: int, data: Path, runs: Path, log, real: Path | None
             recalibrate(run, data, follow=trained.model.follow)
         # or ranked another way than the row's model.top_mode (a scored-on row's, or a
         # preset's default changed since its run was trained)
-        stale = stale or res.get("top_mode", _trained_top_mode(run)) != cfg.model.top_mode
+        stale = stale or (res.get("top_mode") or _trained_top_mode(run)) != cfg.model.top_mode
     quiet = lambda _: None  # noqa: E731
     # the row's choices at prediction time, not the run folder's config.json
     how, follow = cfg.model.top_mode, cfg.model.follow
