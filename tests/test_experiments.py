@@ -886,3 +886,50 @@ def test_the_ranking_benchmark_times_both_rankings_in_turns(trained_run, tmp_pat
     assert all(r["batch-1 ms (median over rounds)"] > 0 for r in res["rows"])
     mean, std = res["time of kinematic over expected_error (mean, std over rounds)"]
     assert mean > 0 and std >= 0
+
+
+def test_the_fast_drift_prior_reads_each_vehicle_in_its_own_frame():
+    from experiments.fast_drift import lateral_ends, prior_table
+    from hgcrn_jax.scenario import OBJECT_TYPES
+
+    S, P, A, F = 1, 2, 5, 60
+    state = np.zeros((S, P, A, 6), np.float32)
+    # (x, y, vx, vy, cos, sin) now; the ends below are 6 s later, scenario frame
+    state[0, -1] = [
+        [0, 0, 20, 0, 1, 0],  # east at 20 m/s, ends 2 m to its right
+        [10, 0, 0, 10, 0, 1],  # north at 10 m/s, ends 3 m to its left (west)
+        [0, 5, -4, 0, -1, 0],  # west at 4 m/s, ends 1 m to its right (north)
+        [0, 0, 1, 0, 1, 0],  # too slow
+        [0, 0, 20, 0, 1, 0],  # a pedestrian
+    ]
+    target = np.zeros((S, A, F, 2), np.float32)
+    target[0, :, -1] = [[120, -2], [7, 60], [-24, 6], [6, 0], [120, 0]]
+    types = [OBJECT_TYPES.index(t) for t in ("vehicle",) * 4 + ("pedestrian",)]
+    data = {
+        "agent_state": state,
+        "agent_mask": np.ones((S, A), bool),
+        "agent_valid": np.ones((S, P, A), bool),
+        "target": target,
+        "target_valid": np.ones((S, A, F), bool),
+        "agent_type": np.array([types]),
+    }
+    r = lateral_ends(data, lane_radius=60.0)
+    np.testing.assert_allclose(r["speed"], [20, 10, 4])
+    np.testing.assert_allclose(r["x"], [120, 60, 24], atol=1e-5)
+    np.testing.assert_allclose(r["y"], [-2, 3, -1], atol=1e-5)
+    assert r["beyond"].tolist() == [True, True, False]
+    rows = {row["speed now (m/s)"]: row for row in prior_table(r)}
+    assert rows["18-22"]["ends > 1.5 m right"] == 1.0 and rows["8-12"]["ends > 1.5 m left"] == 1.0
+    assert rows["3-8"]["vehicles"] == 1 and rows["3-8"]["ends > 1.5 m right"] == 0.0
+
+
+def test_the_fast_drift_parts_add_up_to_the_modes_end(trained_run):
+    from experiments.fast_drift import decoder_parts
+    from hgcrn_jax import behaviour as bh
+    from hgcrn_jax.api import Forecaster
+
+    traj, parts = decoder_parts(Forecaster.from_run(trained_run), bh.free_road(15.0))
+    assert set(parts) == {"lane_anchor", "goal_head"}
+    # the focal car stands at x = 0 on its lane's centre, heading along the road
+    end = bh.POSE.to_local(traj[:, -1]) - [0.0, -bh.LANE_WIDTH / 2]  # (K, 2)
+    np.testing.assert_allclose(end, parts["lane_anchor"] + parts["goal_head"], atol=1e-3)
