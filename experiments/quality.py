@@ -14,6 +14,12 @@ simulator's mix of that name; its val and test are the default's scenes:
     make data DATA=data/sim_free SIM_ARGS="--mix free_roads"
     make preprocess DATA=data/sim_free PROC=data/processed_free
     python -m experiments.quality --rows free_roads --data data/processed_free/tiny
+
+Row lane_reach keeps a larger lane crop (``LANE_REACH``), so its data is preprocessed so:
+
+    make preprocess PROC=data/processed_reach PREP_ARGS="--set graph.lane_radius=150 \
+        --set graph.max_lanes=896 --set graph.max_e0=960 --set graph.max_map_edges=960"
+    python -m experiments.quality --rows lane_reach --data data/processed_reach/tiny
 """
 
 from __future__ import annotations
@@ -35,6 +41,10 @@ from hgcrn_jax.provenance import read_environment
 from hgcrn_jax.runs import CALIBRATION_FILE, CONFIG_FILE, load_calibration, train_seconds
 from hgcrn_jax.scoring import evaluate
 from hgcrn_jax.training import train
+
+# lane_reach's lane crop and its lane budgets (the 99th percentile of 200 training scenes);
+# it trains on data preprocessed so (``PREP_ARGS``: each as ``--set``)
+LANE_REACH = "graph.lane_radius=150 graph.max_lanes=896 graph.max_e0=960 graph.max_map_edges=960"
 
 # Each row adds one change to the row before it (or to the row it names), from the
 # paper's decoder and loss on the data as it is now to the default recipe.
@@ -90,6 +100,13 @@ STEPS: list[tuple[str, str, str] | tuple[str, str, str, str]] = [
         "",
         "kinematic trained on the mix free_roads: a fifth of the training split from a"
         " generated quarter of free-flowing streets (val and test the same scenes)",
+        "kinematic_rank",
+    ),
+    (
+        "lane_reach",
+        LANE_REACH,
+        "kinematic_rank with the lane pieces of 150 m around the focal agent, not 60 m: a"
+        " 25 m/s car's end in 6 s lies on the map (lane budgets at the 99th percentile)",
         "kinematic_rank",
     ),
     (
@@ -428,7 +445,9 @@ def main(argv: list[str] | None = None) -> int:
         "probability; top_mode builds on road (smooth_paths measured worse); lane_goals "
         "and road_all each build on top_mode, lane_candidates on lane_goals, kinematic on "
         "lane_candidates, worlds on kinematic, worlds_marginal on worlds, worlds_collision on "
-        "worlds_marginal; free_roads is the default recipe trained on the simulator's "
+        "worlds_marginal; lane_reach is kinematic_rank with lane pieces kept 150 m around "
+        "the focal agent, not 60 m (data preprocessed so); free_roads is the default recipe "
+        "trained on the simulator's "
         "mix `free_roads` (`data_prep/sim/catalog.py`: a fifth of the training split from "
         "a generated quarter of free-flowing streets; val and test the same scenes as every "
         "other row's). The default "
