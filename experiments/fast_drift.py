@@ -9,8 +9,8 @@ behaviour suite's free roads, split into what the lane pointer and the goal head
    ``MIN_SPEED`` at the last observed step and is seen 6 s later: its end in its own frame
    then (x along its heading, y to its left). By speed now: the mean and median lateral
    end, the shares that end more than ``SIDE_M`` to the right and to the left (a lane
-   change, a turn or a bend), and the share whose end lies beyond the lane crop
-   (``graph.lane_radius`` from the focal agent): there the map says nothing.
+   change, a turn or a bend), and the share whose end lies beyond the lane crop of each
+   model (``graph.lane_radius`` from the focal agent): there the map says nothing.
 2. The models (``--runs``, and the shipped model unless ``--no-shipped``). On each
    ``free_road_<v>`` scene of ``hgcrn_jax.behaviour`` (a straight road, a steady car, no
    junction), each mode's lateral offset at 6 s from the focal lane's centre is split into
@@ -18,7 +18,8 @@ behaviour suite's free roads, split into what the lane pointer and the goal head
    kinematic endpoint), the goal head's learnt offset from it, and the rest (the follow
    pass and the path's last step: zero at 6 s). The row gives the mode that ends farthest
    right, and the right curb's margin (``LANE_WIDTH / 2``): a negative margin fails the
-   suite's "every mode on the road". Only decoders with lane goals (``lanes``,
+   suite's "every mode on the road" (which reads every point of every mode; this table
+   reads the ends). Only decoders with lane goals (``lanes``,
    ``kinematic``, ``worlds``) have the parts; others show their total alone.
 
 Writes ``experiments/results/fast_drift.md`` and ``.json``.
@@ -44,9 +45,10 @@ PARTS = ("lane_anchor", "goal_head")  # the decoder modules whose outputs are th
 COORD_UNIT_M = 10.0  # the network's coordinates are in 10 m units (``COORD_SCALE``)
 
 
-def lateral_ends(data: dict[str, np.ndarray], lane_radius: float) -> dict[str, np.ndarray]:
+def lateral_ends(data: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     """Per moving vehicle (seen at the last observed step and 6 s later): its speed now
-    (m/s), its end at 6 s in its own frame (m), and whether that end is beyond the crop."""
+    (m/s), its end at 6 s in its own frame (m), and that end's distance from the focal
+    agent (m: where it stands against a lane crop)."""
     state = data["agent_state"][:, -1]  # (S, A, 6): metres, m/s, unit heading
     pos, vel, head = state[..., :2], state[..., 2:4], state[..., 4:6]
     speed = np.linalg.norm(vel, axis=-1)
@@ -63,11 +65,12 @@ def lateral_ends(data: dict[str, np.ndarray], lane_radius: float) -> dict[str, n
     rel = data["target"][..., -1, :][keep] - pos[keep]  # (n, 2) scenario frame
     x = rel[:, 0] * h[:, 0] + rel[:, 1] * h[:, 1]
     y = rel[:, 1] * h[:, 0] - rel[:, 0] * h[:, 1]
-    beyond = np.linalg.norm(data["target"][..., -1, :][keep], axis=-1) > lane_radius
-    return {"speed": speed[keep], "x": x, "y": y, "beyond": beyond}
+    reach = np.linalg.norm(data["target"][..., -1, :][keep], axis=-1)
+    return {"speed": speed[keep], "x": x, "y": y, "from_focal": reach}
 
 
-def prior_table(r: dict[str, np.ndarray]) -> list[dict]:
+def prior_table(r: dict[str, np.ndarray], crops: list[float]) -> list[dict]:
+    """By speed now: the lateral ends and the share beyond each crop (metres)."""
     rows = []
     for lo, hi in zip(SPEED_BINS[:-1], SPEED_BINS[1:], strict=True):
         m = (r["speed"] >= lo) & (r["speed"] < hi)
@@ -82,7 +85,7 @@ def prior_table(r: dict[str, np.ndarray]) -> list[dict]:
                 "lateral end, median (m)": float(np.median(y)),
                 f"ends > {SIDE_M:g} m right": float((y < -SIDE_M).mean()),
                 f"ends > {SIDE_M:g} m left": float((y > SIDE_M).mean()),
-                "ends beyond the lane crop": float(r["beyond"][m].mean()),
+                **{f"ends beyond {c:g} m": float((r["from_focal"][m] > c).mean()) for c in crops},
             }
         )
     return rows
@@ -151,9 +154,10 @@ def main(argv: list[str] | None = None) -> int:
     try:
         cfg = preset(args.preset)
         data, _, _ = load_data(args.data / "train", cfg)
-        prior = prior_table(lateral_ends(data, cfg.graph.lane_radius))
         models = [] if args.no_shipped else [("shipped standard", Forecaster.pretrained())]
         models += [(str(r), Forecaster.from_run(Path(r))) for r in args.models]
+        crops = sorted({fc.cfg.graph.lane_radius for _, fc in models} or {cfg.graph.lane_radius})
+        prior = prior_table(lateral_ends(data), crops)
         rows = [row for label, fc in models for row in model_rows(label, fc)]
     except UserError as err:
         print(f"error: {err}", file=sys.stderr)

@@ -913,12 +913,14 @@ def test_the_fast_drift_prior_reads_each_vehicle_in_its_own_frame():
         "target_valid": np.ones((S, A, F), bool),
         "agent_type": np.array([types]),
     }
-    r = lateral_ends(data, lane_radius=60.0)
+    r = lateral_ends(data)
     np.testing.assert_allclose(r["speed"], [20, 10, 4])
     np.testing.assert_allclose(r["x"], [120, 60, 24], atol=1e-5)
     np.testing.assert_allclose(r["y"], [-2, 3, -1], atol=1e-5)
-    assert r["beyond"].tolist() == [True, True, False]
-    rows = {row["speed now (m/s)"]: row for row in prior_table(r)}
+    np.testing.assert_allclose(r["from_focal"], np.hypot([120, 7, -24], [-2, 60, 6]), rtol=1e-6)
+    rows = {row["speed now (m/s)"]: row for row in prior_table(r, [60.0, 150.0])}
+    assert rows["18-22"]["ends beyond 60 m"] == 1.0 and rows["18-22"]["ends beyond 150 m"] == 0.0
+    assert rows["3-8"]["ends beyond 60 m"] == 0.0
     assert rows["18-22"]["ends > 1.5 m right"] == 1.0 and rows["8-12"]["ends > 1.5 m left"] == 1.0
     assert rows["3-8"]["vehicles"] == 1 and rows["3-8"]["ends > 1.5 m right"] == 0.0
 
