@@ -15,11 +15,11 @@ behaviour suite's free roads, split into what the lane pointer and the goal head
    ``free_road_<v>`` scene of ``hgcrn_jax.behaviour`` (a straight road, a steady car, no
    junction), each mode's lateral offset at 6 s from the focal lane's centre is split into
    the decoder's parts: the lane pointer's anchor (``LaneAnchor``, on the lane or on the
-   kinematic endpoint), the goal head's learnt offset from it, and the rest (the follow
-   pass and the path's last step: zero at 6 s). The row gives the mode that ends farthest
-   right, and the right curb's margin (``LANE_WIDTH / 2``): a negative margin fails the
-   suite's "every mode on the road" (which reads every point of every mode; this table
-   reads the ends). Only decoders with lane goals (``lanes``,
+   kinematic endpoint) and the goal head's learnt offset from it, which add up to the
+   mode's end on a road with no one ahead (a test holds them so). The row gives the mode
+   that ends farthest right, and the right curb's margin (``LANE_WIDTH / 2``): a negative
+   margin fails the suite's "every mode on the road" (which reads every point of every
+   mode; this table reads the ends). Only decoders with lane goals (``lanes``,
    ``kinematic``, ``worlds``) have the parts; others show their total alone.
 
 Writes ``experiments/results/fast_drift.md`` and ``.json``.
@@ -35,6 +35,7 @@ import numpy as np
 from experiments.harness import Arg, add_shared, machine, markdown, parser, write_results
 from hgcrn_jax.checkpoints import quiet_checkpoint_logs
 from hgcrn_jax.errors import UserError
+from hgcrn_jax.model.graph_batch import COORD_SCALE  # the network's units: 10 m
 from hgcrn_jax.scenario import OBJECT_TYPES
 
 MIN_SPEED = 3.0  # m/s: the slowest vehicle the prior's table counts
@@ -42,7 +43,6 @@ SIDE_M = 1.5  # metres left or right of the heading line at 6 s: it left its lin
 SPEED_BINS = (3.0, 8.0, 12.0, 15.0, 18.0, 22.0, np.inf)  # m/s, the speed now
 SPEEDS = (5.0, 10.0, 15.0, 20.0, 25.0)  # the behaviour suite's free roads
 PARTS = ("lane_anchor", "goal_head")  # the decoder modules whose outputs are the parts
-COORD_UNIT_M = 10.0  # the network's coordinates are in 10 m units (``COORD_SCALE``)
 
 
 def lateral_ends(data: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
@@ -103,7 +103,7 @@ def decoder_parts(fc, case) -> tuple[np.ndarray, dict[str, np.ndarray]]:
     def record(next_fun, args, kwargs, context):
         out = next_fun(*args, **kwargs)
         if context.method_name == "__call__" and context.module.name in PARTS:
-            seen[context.module.name] = np.asarray(out)[0] * COORD_UNIT_M
+            seen[context.module.name] = np.asarray(out)[0] / COORD_SCALE
         return out
 
     with nn.intercept_methods(record), jax.disable_jit():
