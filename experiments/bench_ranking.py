@@ -18,6 +18,7 @@ import numpy as np
 from experiments import harness
 from hgcrn_jax import behaviour as bh
 from hgcrn_jax.checkpoints import quiet_checkpoint_logs
+from hgcrn_jax.cli import add_run_dir_arg
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -27,7 +28,7 @@ def main(argv: list[str] | None = None) -> int:
 
     quiet_checkpoint_logs()
     ap = harness.parser(__doc__, reps=10, rounds=5, out=harness.RESULTS)
-    ap.add_argument("--run-dir", type=Path, default=Path("src/hgcrn_jax/pretrained/standard"))
+    add_run_dir_arg(ap, default=Path("src/hgcrn_jax/pretrained/standard"))
     ap.add_argument("--a", default="expected_error", help="side A's model.top_mode")
     ap.add_argument("--b", default="kinematic", help="side B's model.top_mode")
     args = ap.parse_args(argv)

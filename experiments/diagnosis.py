@@ -36,7 +36,7 @@ import numpy as np
 from experiments.harness import Arg, add_shared, parser, write_results
 
 # what is ahead, as the kinematic ranking judges it (``hgcrn_jax.anchor``)
-from hgcrn_jax.anchor import BEHIND_M, INTERSECTION_FEATURE, anchor_for
+from hgcrn_jax.anchor import BEHIND_M, INTERSECTION_FEATURE, anchor_for, what_is_ahead
 from hgcrn_jax.anchor import JUNCTION_LATERAL_M as REACH_LATERAL
 from hgcrn_jax.anchor import LANE_HALF_M as LANE_HALF
 from hgcrn_jax.checkpoints import quiet_checkpoint_logs
@@ -157,23 +157,8 @@ def agent_rows(
     reach = np.minimum(np.maximum(v0 * fut.shape[2] * STEP_S, JUNCTION_M), crop)
     d = now - hist[..., -1 - SPEED_WINDOW, :]
     head = d / np.maximum(np.linalg.norm(d, axis=-1, keepdims=True), 1e-6)  # (S, A, 2)
-    side = np.stack([-head[..., 1], head[..., 0]], -1)
-    inter = data["lane_mask"] & (data["lane_feat"][..., INTERSECTION_FEATURE] > 0.5)
     seen = data["agent_mask"] & hv[..., -1]
-    junction, ahead = np.zeros_like(ok), np.zeros_like(ok)
-    for i in range(0, len(ok), chunk):  # (chunk, A, L, 2) at a time
-        sl = slice(i, i + chunk)
-        rel = data["lane_coord"][sl, None] - now[sl, :, None]  # (c, A, L, 2)
-        x = np.einsum("cald,cad->cal", rel, head[sl])
-        y = np.einsum("cald,cad->cal", rel, side[sl])
-        r = reach[sl, :, None]
-        near = (x >= BEHIND_M) & (x <= r) & (np.abs(y) <= REACH_LATERAL)
-        junction[sl] = (inter[sl, None] & near).any(-1)
-        rel = now[sl, None] - now[sl, :, None]  # (c, A, A, 2): j relative to i
-        x = np.einsum("cijd,cid->cij", rel, head[sl])
-        y = np.einsum("cijd,cid->cij", rel, side[sl])
-        other = seen[sl, None] & ~np.eye(ok.shape[1], dtype=bool)[None]
-        ahead[sl] = (other & (x > 0) & (x <= r) & (np.abs(y) <= LANE_HALF)).any(-1)
+    junction, ahead = what_is_ahead(data, now, head, reach, seen, chunk=chunk)
     covered = np.linalg.norm(fut[..., -1, :] - now, axis=-1)
     return {
         "v0": v0[ok],

@@ -33,6 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from experiments.harness import Arg, add_shared, machine, markdown, parser, write_results
+from hgcrn_jax.anchor import frames_now
 from hgcrn_jax.checkpoints import quiet_checkpoint_logs
 from hgcrn_jax.errors import UserError
 from hgcrn_jax.model.graph_batch import COORD_SCALE  # the network's units: 10 m
@@ -49,23 +50,20 @@ def lateral_ends(data: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     """Per moving vehicle (seen at the last observed step and 6 s later): its speed now
     (m/s), its end at 6 s in its own frame (m), and that end's distance from the focal
     agent (m: where it stands against a lane crop)."""
-    state = data["agent_state"][:, -1]  # (S, A, 6): metres, m/s, unit heading
-    pos, vel, head = state[..., :2], state[..., 2:4], state[..., 4:6]
+    pos, vel, head, side, headed = frames_now(data)  # each agent's frame now
     speed = np.linalg.norm(vel, axis=-1)
-    norm = np.linalg.norm(head, axis=-1)
     keep = (
         data["agent_mask"]
         & data["agent_valid"][:, -1]
         & data["target_valid"][..., -1]
         & (data["agent_type"] == OBJECT_TYPES.index("vehicle"))
         & (speed > MIN_SPEED)
-        & (norm > 1e-6)
+        & headed
     )
-    h = head[keep] / norm[keep][:, None]
-    rel = data["target"][..., -1, :][keep] - pos[keep]  # (n, 2) scenario frame
-    x = rel[:, 0] * h[:, 0] + rel[:, 1] * h[:, 1]
-    y = rel[:, 1] * h[:, 0] - rel[:, 0] * h[:, 1]
-    reach = np.linalg.norm(data["target"][..., -1, :][keep], axis=-1)
+    end = data["target"][..., -1, :][keep]  # (n, 2) scenario frame
+    rel = end - pos[keep]
+    x, y = np.sum(rel * head[keep], -1), np.sum(rel * side[keep], -1)
+    reach = np.linalg.norm(end, axis=-1)
     return {"speed": speed[keep], "x": x, "y": y, "from_focal": reach}
 
 

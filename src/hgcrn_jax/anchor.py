@@ -51,11 +51,7 @@ def kinematic_ends(data: dict[str, np.ndarray], num_future: int) -> np.ndarray:
     changes at the acceleration of the last snapshot against the one before (0 where a
     step of them is unobserved) and is held at 0 once it gets there; the lateral speed
     is held."""
-    state = np.asarray(data["agent_state"][:, -1], np.float64)  # (S, A, 6)
-    pos, vel, head = state[..., :2], state[..., 2:4], state[..., 4:6]
-    hn = np.linalg.norm(head, axis=-1, keepdims=True)
-    head = np.where(hn > 1e-6, head / np.maximum(hn, 1e-6), np.array([1.0, 0.0]))
-    side = np.stack([-head[..., 1], head[..., 0]], -1)
+    pos, vel, head, side, _ = frames_now(data)
     v, v_lat = np.sum(vel * head, -1), np.sum(vel * side, -1)
     disp = np.asarray(data["agent_disp"], np.float64)  # (S, P, A, TAU, 2)
     accel = np.zeros(v.shape)
@@ -74,22 +70,36 @@ def kinematic_ends(data: dict[str, np.ndarray], num_future: int) -> np.ndarray:
     return pos + along[..., None] * head + (v_lat * t)[..., None] * side
 
 
-def unhindered(
-    data: dict[str, np.ndarray], num_future: int, junctions: bool = True, chunk: int = 64
-) -> np.ndarray:
-    """(S, A) bool: the road users observed now, with a heading, that have neither an
-    intersection lane piece (x in [``BEHIND_M``, reach], |y| <= ``JUNCTION_LATERAL_M``
-    in their frame; not looked for without ``junctions``) nor another agent observed now
-    (0 < x <= reach, |y| <= ``LANE_HALF_M``) ahead, reach = max(speed x the forecast's
-    span, ``REACH_MIN_M``)."""
+def frames_now(
+    data: dict[str, np.ndarray],
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Each agent's frame at the last observed step, from the model inputs of S scenes:
+    position (S, A, 2) and velocity (S, A, 2) in the scenario frame, the unit heading
+    (S, A, 2; +x where the state has none), the unit vector to its left (S, A, 2) and
+    whether the state has a heading (S, A)."""
     state = np.asarray(data["agent_state"][:, -1], np.float64)  # (S, A, 6)
     pos, vel, head = state[..., :2], state[..., 2:4], state[..., 4:6]
-    hn = np.linalg.norm(head, axis=-1)
-    head = head / np.maximum(hn, 1e-6)[..., None]
+    hn = np.linalg.norm(head, axis=-1, keepdims=True)
+    head = np.where(hn > 1e-6, head / np.maximum(hn, 1e-6), np.array([1.0, 0.0]))
     side = np.stack([-head[..., 1], head[..., 0]], -1)
-    reach = np.maximum(np.linalg.norm(vel, axis=-1) * num_future * STEP_S, REACH_MIN_M)
-    seen = np.asarray(data["agent_mask"]) & np.asarray(data["agent_valid"][:, -1])
-    road = np.isin(data["agent_type"], ROAD_USERS)
+    return pos, vel, head, side, hn[..., 0] > 1e-6
+
+
+def what_is_ahead(
+    data: dict[str, np.ndarray],
+    pos: np.ndarray,
+    head: np.ndarray,
+    reach: np.ndarray,
+    seen: np.ndarray,
+    junctions: bool = True,
+    chunk: int = 64,
+) -> tuple[np.ndarray, np.ndarray]:
+    """(S, A) bool each: whether an intersection lane piece (x in [``BEHIND_M``, reach],
+    |y| <= ``JUNCTION_LATERAL_M``; none without ``junctions``) and whether another agent
+    of ``seen`` (0 < x <= reach, |y| <= ``LANE_HALF_M``) lie ahead of each agent, in the
+    frame of its position ``pos`` and unit heading ``head`` (S, A, 2), ``reach`` (S, A)
+    metres."""
+    side = np.stack([-head[..., 1], head[..., 0]], -1)
     inter = np.asarray(data["lane_mask"]) & (data["lane_feat"][..., INTERSECTION_FEATURE] > 0.5)
     inter &= junctions
     junction = np.zeros(seen.shape, bool)
@@ -108,7 +118,22 @@ def unhindered(
         y = np.einsum("cijd,cid->cij", rel, side[sl])
         other = seen[sl, None] & ~np.eye(A, dtype=bool)[None]
         ahead[sl] = (other & (x > 0) & (x <= r) & (np.abs(y) <= LANE_HALF_M)).any(-1)
-    return seen & road & (hn > 1e-6) & ~junction & ~ahead
+    return junction, ahead
+
+
+def unhindered(
+    data: dict[str, np.ndarray], num_future: int, junctions: bool = True, chunk: int = 64
+) -> np.ndarray:
+    """(S, A) bool: the road users observed now, with a heading, that have neither an
+    intersection lane piece nor another agent observed now ahead (``what_is_ahead``;
+    junctions not looked for without ``junctions``) within reach = max(speed x the
+    forecast's span, ``REACH_MIN_M``)."""
+    pos, vel, head, _, headed = frames_now(data)
+    reach = np.maximum(np.linalg.norm(vel, axis=-1) * num_future * STEP_S, REACH_MIN_M)
+    seen = np.asarray(data["agent_mask"]) & np.asarray(data["agent_valid"][:, -1])
+    road = np.isin(data["agent_type"], ROAD_USERS)
+    junction, ahead = what_is_ahead(data, pos, head, reach, seen, junctions, chunk)
+    return seen & road & headed & ~junction & ~ahead
 
 
 def kinematic_anchor(data: dict[str, np.ndarray], num_future: int) -> Anchor:
