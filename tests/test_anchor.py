@@ -9,7 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scenes import model_inputs as scene
 
-from hgcrn_jax.anchor import Anchor, kinematic_anchor, unhindered
+from hgcrn_jax.anchor import Anchor, comes_to_rest, kinematic_anchor, unhindered
 from hgcrn_jax.prediction import probabilities, rank_top_mode
 
 F = 60
@@ -59,6 +59,25 @@ def test_the_anchor_is_the_constant_acceleration_endpoint():
     np.testing.assert_allclose(anchor.end[0, 0], [60.0, 0.0], atol=1e-3)
     # braking at 2 m/s^2 from 8 m/s: it stops 16 m on
     np.testing.assert_allclose(anchor.end[0, 1], [0.0, 36.0], atol=1e-3)
+
+
+def test_who_keeps_going_towards_a_junction():
+    data = scene(
+        [
+            (0.0, 0.0, 0.0, 10.0, "vehicle"),  # 0: steady, a junction 25 m ahead: going
+            (0.0, 40.0, 0.0, 10.0, "vehicle"),  # 1: braking at 2.5 m/s^2: may stop
+            (0.0, 80.0, 0.0, 4.0, "vehicle"),  # 2: rolling at 4 m/s: may stop
+            (0.0, 120.0, 0.0, 10.0, "vehicle"),  # 3: a car ahead of it
+            (15.0, 120.5, 0.0, 8.0, "vehicle"),  # 4: 3's leader, going too
+            (0.0, 160.0, 0.0, 10.0, "vehicle"),  # 5: no junction: free, not going
+        ],
+        lanes=[(25.0, y, True) for y in (0.0, 40.0, 80.0, 120.0)],
+        accel={1: -2.5},
+    )
+    anchor = kinematic_anchor(data, F)
+    assert anchor.going[0].tolist() == [True, False, False, False, True, False, False]
+    assert anchor.free[0].tolist() == [False, False, False, False, False, True, False]
+    assert not (anchor.going & anchor.free).any()
 
 
 @settings(max_examples=25, deadline=None)
@@ -112,6 +131,35 @@ def test_a_free_agent_gets_the_mode_nearest_its_kinematics_first():
     assert probabilities(traj, scores, 1.0, "kinematic", None, anchor)[0].argmax() == 2
     with pytest.raises(ValueError, match="kinematic needs"):
         rank_top_mode(traj, probs, "kinematic")
+
+
+def _stopping(stop_at: float) -> np.ndarray:
+    """(F, 2): from 10 m/s, braking evenly to rest ``stop_at`` m on within 5 s, held."""
+    t = np.arange(1, F + 1) * 0.1
+    a = 100.0 / (2 * stop_at)
+    t_stop = 10.0 / a
+    x = np.where(t < t_stop, 10.0 * t - 0.5 * a * t**2, stop_at)
+    return np.stack([x, np.zeros(F)], -1)
+
+
+def test_a_car_that_keeps_going_gets_no_mode_at_rest_first():
+    assert comes_to_rest(_stopping(25.0)) and not comes_to_rest(_modes()[0, 0])
+    # three modes of one car: at rest 25 m on (the learnt choice), 45 m and 60 m on
+    traj = np.stack([_stopping(25.0), _modes()[0, 1], _modes()[0, 2]])[None]
+    probs = np.array([[0.7, 0.2, 0.1]])
+    end = np.array([[60.0, 0.0]])
+    learnt = rank_top_mode(traj, probs, "expected_error")
+    assert learnt[0].argmax() == 0
+
+    def top(going, free=False, modes=traj):
+        anchor = Anchor(end, np.array([free]), None if going is None else np.array([going]))
+        return int(rank_top_mode(modes, probs, "kinematic", anchor=anchor)[0].argmax())
+
+    assert top(None) == top(False) == 0  # not going (or not looked at): the learnt choice
+    assert top(True) == 1  # going: the learnt choice among the modes that move
+    assert top(True, free=True) == 2  # free as well: the kinematic end, as before
+    at_rest = np.stack([_stopping(15.0), _stopping(20.0), _stopping(25.0)])[None]
+    assert top(True, modes=at_rest) == rank_top_mode(at_rest, probs, "expected_error")[0].argmax()
 
 
 def test_the_kinematic_ranking_follows_a_braking_cars_stop_point():

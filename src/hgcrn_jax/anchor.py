@@ -10,9 +10,15 @@ within the distance constant velocity takes it in the forecast (at least
 ``REACH_MIN_M``) — the top mode is the mode whose endpoint is nearest its
 constant-acceleration endpoint (the kinematic decoder's prior, ``decoder.kinematic_path``:
 held at rest once a braking car stops). Everyone else keeps the learnt ranking
-(``expected_error``). It looks only at what the model sees: the history now and the lane
-crop (``graph.lane_radius``); nothing beyond the crop counts as ahead. Numpy only, so
-that an artifact ranks as the live model does without the model's code.
+(``expected_error``), with one exception: a road user that *keeps going* — moving at
+``GOING_SPEED`` or more, not braking (``GOING_ACCEL``), no agent ahead, a junction in
+reach — never gets a top mode that comes to rest (``comes_to_rest``) where one of its
+modes does not. Nothing in its history or ahead of it asks it to stop, and in the
+simulator too such cars rarely stop (``experiments/results/diagnosis.md``: 0-15 % by
+speed); the junction is why they may slow, for a turn, so the learnt ranking chooses
+among the modes that move. It looks only at what the model sees: the history now and
+the lane crop (``graph.lane_radius``); nothing beyond the crop counts as ahead. Numpy
+only, so that an artifact ranks as the live model does without the model's code.
 """
 
 from __future__ import annotations
@@ -29,18 +35,34 @@ BEHIND_M = -5.0  # a junction piece this far behind the agent's centre still cou
 JUNCTION_LATERAL_M = 10.0  # either side of the heading line: a junction "ahead"
 LANE_HALF_M = 2.5  # either side of the heading line: an agent ahead "in its lane"
 INTERSECTION_FEATURE = 4  # lane_feat column (graph.lanes.LaneNodes.features)
+GOING_SPEED = 5.0  # m/s along the heading: at least this, a road user that keeps going
+GOING_ACCEL = -0.5  # m/s^2: braking harder than this, it may be stopping
+REST_SPEED = 1.0  # m/s over the last REST_STEPS of a mode: it comes to rest
+REST_STEPS = 5
 
 
 class Anchor(NamedTuple):
     """Per agent: ``end`` (..., 2) its constant-acceleration endpoint (scenario frame,
-    metres) and ``free`` (...) whether nothing ahead of it asks it to stop."""
+    metres), ``free`` (...) whether nothing ahead of it asks it to stop and ``going``
+    (...) whether it keeps going through the junction in its reach (None: not looked at,
+    as the ranking was before)."""
 
     end: np.ndarray
     free: np.ndarray
+    going: np.ndarray | None = None
 
     def take(self, index) -> Anchor:
         """The anchor of the agents ``index`` selects (as the forecasts are indexed)."""
-        return Anchor(self.end[index], self.free[index])
+        going = None if self.going is None else self.going[index]
+        return Anchor(self.end[index], self.free[index], going)
+
+
+def comes_to_rest(traj: np.ndarray) -> np.ndarray:
+    """traj (..., F, 2) metres -> (...): the path's speed over its last ``REST_STEPS``
+    (all its steps where it has fewer) is below ``REST_SPEED``."""
+    steps = min(REST_STEPS, traj.shape[-2] - 1)
+    last = traj[..., -1, :] - traj[..., -1 - steps, :]
+    return np.linalg.norm(last, axis=-1) < REST_SPEED * steps * STEP_S
 
 
 def kinematic_ends(data: dict[str, np.ndarray], num_future: int) -> np.ndarray:
@@ -53,14 +75,7 @@ def kinematic_ends(data: dict[str, np.ndarray], num_future: int) -> np.ndarray:
     is held."""
     pos, vel, head, side, _ = frames_now(data)
     v, v_lat = np.sum(vel * head, -1), np.sum(vel * side, -1)
-    disp = np.asarray(data["agent_disp"], np.float64)  # (S, P, A, TAU, 2)
-    accel = np.zeros(v.shape)
-    if disp.shape[1] >= 2:
-        span = disp.shape[3] * STEP_S
-        snap = disp[:, -2:].sum(3) / span  # (S, 2, A, 2): mean velocity of each snapshot
-        acc = np.sum((snap[:, 1] - snap[:, 0]) * head, -1) / span
-        ok = np.asarray(data["agent_disp_valid"])[:, -2:].all((1, 3))
-        accel = np.where(ok, np.clip(acc, *ACCEL_RANGE), 0.0)
+    accel = accel_now(data, head)
     t = num_future * STEP_S
     a = np.where(v > 0, accel, 0.0)
     with np.errstate(divide="ignore"):
@@ -68,6 +83,20 @@ def kinematic_ends(data: dict[str, np.ndarray], num_future: int) -> np.ndarray:
     tt = np.minimum(t, t_stop)
     along = v * tt + 0.5 * a * tt**2
     return pos + along[..., None] * head + (v_lat * t)[..., None] * side
+
+
+def accel_now(data: dict[str, np.ndarray], head: np.ndarray) -> np.ndarray:
+    """(S, A) m/s^2: each agent's acceleration along its unit heading ``head`` (S, A, 2),
+    the last snapshot's mean velocity against the one before's (``ACCEL_RANGE``-clipped;
+    0 where a step of them is unobserved or there is one snapshot)."""
+    disp = np.asarray(data["agent_disp"], np.float64)  # (S, P, A, TAU, 2)
+    if disp.shape[1] < 2:
+        return np.zeros(head.shape[:-1])
+    span = disp.shape[3] * STEP_S
+    snap = disp[:, -2:].sum(3) / span  # (S, 2, A, 2): mean velocity of each snapshot
+    acc = np.sum((snap[:, 1] - snap[:, 0]) * head, -1) / span
+    ok = np.asarray(data["agent_disp_valid"])[:, -2:].all((1, 3))
+    return np.where(ok, np.clip(acc, *ACCEL_RANGE), 0.0)
 
 
 def frames_now(
@@ -121,24 +150,37 @@ def what_is_ahead(
     return junction, ahead
 
 
-def unhindered(
+def hindrances(
     data: dict[str, np.ndarray], num_future: int, junctions: bool = True, chunk: int = 64
-) -> np.ndarray:
-    """(S, A) bool: the road users observed now, with a heading, that have neither an
-    intersection lane piece nor another agent observed now ahead (``what_is_ahead``;
-    junctions not looked for without ``junctions``) within reach = max(speed x the
-    forecast's span, ``REACH_MIN_M``)."""
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(S, A) bool each: the road users observed now with a heading, whether an
+    intersection lane piece and whether another agent observed now lie ahead of each
+    (``what_is_ahead``; junctions not looked for without ``junctions``) within reach =
+    max(speed x the forecast's span, ``REACH_MIN_M``)."""
     pos, vel, head, _, headed = frames_now(data)
     reach = np.maximum(np.linalg.norm(vel, axis=-1) * num_future * STEP_S, REACH_MIN_M)
     seen = np.asarray(data["agent_mask"]) & np.asarray(data["agent_valid"][:, -1])
     road = np.isin(data["agent_type"], ROAD_USERS)
     junction, ahead = what_is_ahead(data, pos, head, reach, seen, junctions, chunk)
-    return seen & road & headed & ~junction & ~ahead
+    return seen & road & headed, junction, ahead
+
+
+def unhindered(
+    data: dict[str, np.ndarray], num_future: int, junctions: bool = True, chunk: int = 64
+) -> np.ndarray:
+    """(S, A) bool: the road users with neither a junction nor an agent ahead in reach
+    (``hindrances``)."""
+    road, junction, ahead = hindrances(data, num_future, junctions, chunk)
+    return road & ~junction & ~ahead
 
 
 def kinematic_anchor(data: dict[str, np.ndarray], num_future: int) -> Anchor:
     """The anchor (S, A) of the model inputs of S scenes."""
-    return Anchor(kinematic_ends(data, num_future), unhindered(data, num_future))
+    road, junction, ahead = hindrances(data, num_future)
+    _, vel, head, _, _ = frames_now(data)
+    moving = (np.sum(vel * head, -1) >= GOING_SPEED) & (accel_now(data, head) >= GOING_ACCEL)
+    going = road & junction & ~ahead & moving
+    return Anchor(kinematic_ends(data, num_future), road & ~junction & ~ahead, going)
 
 
 def anchor_for(how: str, data: dict[str, np.ndarray], num_future: int) -> Anchor | None:

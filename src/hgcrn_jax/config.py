@@ -262,7 +262,9 @@ class ModelConfig:
         top_mode: which mode gets the highest probability (the @1 forecast):
             kinematic (the default): expected_error, except that a road user with no
             junction and no other agent ahead within its reach gets the mode nearest
-            its own constant-acceleration endpoint (``anchor``); expected_error, the
+            its own constant-acceleration endpoint, and one that keeps going towards a
+            junction (moving, not braking, no one ahead) no mode at rest (``anchor``);
+            expected_error, the
             one nearest the others' endpoints on average under the forecast's own
             probabilities (a minimum-Bayes-risk choice); or probability, the most
             probable (the paper's). An inference-time choice

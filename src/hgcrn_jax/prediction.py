@@ -18,7 +18,7 @@ import jax
 import numpy as np
 
 from hgcrn_jax import schema
-from hgcrn_jax.anchor import Anchor
+from hgcrn_jax.anchor import Anchor, comes_to_rest
 from hgcrn_jax.batching import EdgeBudgets, eval_batches
 from hgcrn_jax.config import Config
 from hgcrn_jax.scenario import STEP_S
@@ -130,9 +130,11 @@ def rank_top_mode(
     extreme one (a braking or an accelerating variant of the same path); the central one
     is what a single forecast should be. ``kinematic`` is ``expected_error`` except for
     the agents ``anchor`` (``anchor.Anchor``, indexed as traj's leading axes) marks free:
-    there the mode whose endpoint is nearest the agent's constant-acceleration endpoint.
-    The two modes swap probabilities, so the set of K probabilities, and every K = 6
-    metric except through the Brier term of the best mode, is unchanged."""
+    there the mode whose endpoint is nearest the agent's constant-acceleration endpoint;
+    and for those it marks ``going``, the modes that come to rest are passed over where
+    another is left (``anchor.comes_to_rest``). The two modes swap probabilities, so the
+    set of K probabilities, and every K = 6 metric except through the Brier term of the
+    best mode, is unchanged."""
     if how == "probability":
         return probs
     if how not in ("expected_error", "kinematic"):
@@ -143,6 +145,10 @@ def rank_top_mode(
             raise ValueError("model.top_mode=kinematic needs the agents' anchor.Anchor")
         off = np.linalg.norm(traj[..., -1, :] - anchor.end[..., None, :], axis=-1)  # (..., K)
         risk = np.where(anchor.free[..., None], off, risk)
+        if anchor.going is not None:  # a road user that keeps going: not a mode at rest
+            rest = comes_to_rest(traj)  # (..., K)
+            drop = anchor.going[..., None] & rest & ~rest.all(-1, keepdims=True)
+            risk = np.where(drop, np.inf, risk)
     return put_first(probs, risk)
 
 
