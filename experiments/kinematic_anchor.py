@@ -7,10 +7,16 @@ six modes, so every K = 6 metric is unchanged:
 - ``blend 0.2``: for every agent, (1 - lam) x that risk + lam x |end_k - end_ca|, end_ca
   the endpoint of its constant-acceleration path (``anchor.kinematic_ends``: held at rest
   once a braking agent stops);
-- ``kinematic`` (``model.top_mode=kinematic``): the learnt ranking, except that a road
-  user with no junction and no other agent ahead within its reach (``anchor.unhindered``)
-  gets the mode nearest end_ca;
-- ``kinematic, junctions ignored``: the same with only agents ahead counted.
+- ``kinematic, stops allowed``: the learnt ranking, except that a road user with no
+  junction and no other agent ahead within its reach (``anchor.unhindered``) gets the
+  mode nearest end_ca (the default before ``going``);
+- ``kinematic`` (``model.top_mode=kinematic``): the same, and a road user that keeps
+  going towards a junction (``anchor.Anchor.going``) never gets a mode at rest first;
+- ``kinematic, straight on``: ``kinematic``, and where a going road user's top mode goes
+  straight (``goes_straight``), the straight mode nearest end_ca: a junction may slow a
+  car for a turn, but nothing it sees asks it to slow on the straight through;
+- ``kinematic, junctions ignored``: ``kinematic, stops allowed`` with only agents ahead
+  counted.
 
 For each model: minFDE@1 of the focal and of every scored agent on val and test, the
 share of them free, and the behaviour suite's checks (``hgcrn_jax.behaviour``).
@@ -30,14 +36,57 @@ import numpy as np
 
 from experiments.harness import Arg, add_shared, parser, write_results
 from hgcrn_jax import behaviour as bh
-from hgcrn_jax.anchor import Anchor, kinematic_ends, unhindered
+from hgcrn_jax.anchor import (
+    GOING_ACCEL,
+    GOING_SPEED,
+    Anchor,
+    kinematic_anchor,
+    kinematic_ends,
+    unhindered,
+)
 from hgcrn_jax.checkpoints import quiet_checkpoint_logs
 from hgcrn_jax.errors import UserError
 from hgcrn_jax.prediction import endpoint_risk, predict_split, probabilities, put_first, softmax
 from hgcrn_jax.scoring import eligible, load_data
 
 BLEND = 0.2  # the blend of the table before (lam = 0.2: 24/24 for two of four models)
-RANKINGS = ("expected_error", f"blend {BLEND:g}", "kinematic", "kinematic, junctions ignored")
+RANKINGS = (
+    "expected_error",
+    f"blend {BLEND:g}",
+    "kinematic, stops allowed",
+    "kinematic",
+    "kinematic, straight on",
+    "kinematic, junctions ignored",
+)
+STRAIGHT_DEG = 20.0  # a mode's heading at its end within this of its heading at its start
+STRAIGHT_LATERAL_M = 4.0  # and its end within this of the line it starts on
+
+
+def goes_straight(traj: np.ndarray) -> np.ndarray:
+    """traj (..., F, 2) -> (...): the path ends heading within ``STRAIGHT_DEG`` of where
+    its first 0.5 s heads, within ``STRAIGHT_LATERAL_M`` of that line (a path at rest at
+    its end counts as straight)."""
+    n = min(5, traj.shape[-2] - 1)  # 0.5 s at 10 Hz, all of a shorter path
+    first = traj[..., n, :] - traj[..., 0, :]
+    last = traj[..., -1, :] - traj[..., -1 - n, :]
+    unit = first / np.maximum(np.linalg.norm(first, axis=-1, keepdims=True), 1e-6)
+    rel = traj[..., -1, :] - traj[..., 0, :]
+    lateral = np.abs(rel[..., 0] * unit[..., 1] - rel[..., 1] * unit[..., 0])
+    norm = np.linalg.norm(last, axis=-1)
+    cos = np.sum(last * unit, -1) / np.maximum(norm, 1e-6)
+    turned = (cos < np.cos(np.radians(STRAIGHT_DEG))) & (norm > 0.5)
+    return ~turned & (lateral <= STRAIGHT_LATERAL_M)
+
+
+def straight_on(traj: np.ndarray, probs: np.ndarray, anchor: Anchor) -> np.ndarray:
+    """probs (..., K) ranked by ``kinematic`` -> the straight mode nearest the anchor's
+    end first where a going agent's top mode goes straight."""
+    straight = goes_straight(traj)  # (..., K)
+    top_straight = np.take_along_axis(straight, probs.argmax(-1)[..., None], -1)[..., 0]
+    off = np.linalg.norm(traj[..., -1, :] - anchor.end[..., None, :], axis=-1)
+    risk = np.where(straight, off, np.inf)
+    chosen = (anchor.going & top_straight)[..., None]
+    return np.where(chosen, put_first(probs, risk), probs)
 
 
 def ranked_probs(
@@ -50,7 +99,12 @@ def ranked_probs(
     if how == "expected_error":
         return probabilities(traj, scores, t, how, top_t)
     if how == "kinematic":
-        return probabilities(traj, scores, t, how, top_t, anchors["junctions"])
+        return probabilities(traj, scores, t, how, top_t, anchors["default"])
+    if how == "kinematic, straight on":
+        ranked = probabilities(traj, scores, t, "kinematic", top_t, anchors["default"])
+        return straight_on(traj, ranked, anchors["default"])
+    if how == "kinematic, stops allowed":
+        return probabilities(traj, scores, t, "kinematic", top_t, anchors["junctions"])
     if how == "kinematic, junctions ignored":
         return probabilities(traj, scores, t, "kinematic", top_t, anchors["agents"])
     risk = endpoint_risk(traj, softmax(scores / (top_t or t)))
@@ -59,18 +113,20 @@ def ranked_probs(
 
 
 def anchors_of(data: dict[str, np.ndarray], num_future: int) -> dict[str, Anchor]:
-    """The kinematic anchors (S, A) of some scenes: free of junctions and agents ahead,
-    and free of agents ahead only."""
+    """The kinematic anchors (S, A) of some scenes: the default, free of junctions and
+    agents ahead (no one marked going), and free of agents ahead only."""
     end = kinematic_ends(data, num_future)
     return {
+        "default": kinematic_anchor(data, num_future),
         "junctions": Anchor(end, unhindered(data, num_future)),
         "agents": Anchor(end, unhindered(data, num_future, junctions=False)),
     }
 
 
 def split_errors(model, data: dict[str, np.ndarray]) -> dict[str, dict]:
-    """minFDE@1 of the focal and of the scored agents under each of ``RANKINGS``, and the
-    share of them free (with junctions counted, and not)."""
+    """minFDE@1 of the focal and of the scored agents under each of ``RANKINGS``, the
+    share of them free (with junctions counted, and not) and going, and how many get
+    another top mode for going (``moved``)."""
     traj, scores = predict_split(model.predict, model.params, data, model.budgets)
     d = {k: v[: len(traj)] for k, v in data.items()}
     anchors = anchors_of(d, traj.shape[-2])
@@ -79,13 +135,16 @@ def split_errors(model, data: dict[str, np.ndarray]) -> dict[str, dict]:
     for name, mask in zip(("focal", "scored"), eligible(d)):
         tr, q, g = traj[mask], scores[mask], gt[mask]
         mine = {k: a.take(mask) for k, a in anchors.items()}
-        errs = {}
+        errs, tops = {}, {}
         for how in RANKINGS:
-            top = ranked_probs(tr, q, mine, model, how).argmax(-1)
+            tops[how] = top = ranked_probs(tr, q, mine, model, how).argmax(-1)
             end = np.take_along_axis(tr[:, :, -1], top[:, None, None], 1)[:, 0]
             errs[how] = float(np.linalg.norm(end - g, axis=-1).mean())
-        free = {k: float(a.free.mean()) for k, a in mine.items()}
-        out[name] = {"minFDE@1": errs, "free": free, "count": int(mask.sum())}
+        free = {k: float(a.free.mean()) for k, a in mine.items() if k != "default"}
+        free["going"] = float(mine["default"].going.mean())
+        # how often keeping going changes the top mode: a mode at rest passed over
+        moved = int((tops["kinematic"] != tops["kinematic, stops allowed"]).sum())
+        out[name] = {"minFDE@1": errs, "free": free, "count": int(mask.sum()), "moved": moved}
     return out
 
 
@@ -153,21 +212,30 @@ def tables(rows: list[dict], cmd: str) -> str:
         lines.append(f"| {how} | " + " | ".join(cells) + f" | {np.mean(beh):.1f} | {min(beh)} |")
     lines += [
         "",
-        "Each model: minFDE@1 on val / test (focal) and the checks passed, per ranking.",
+        "Each model: minFDE@1 on val / test (focal) and the checks passed, per ranking; "
+        "*moved*: the agents (focal / scored, val + test) whose top mode keeping going "
+        "changes (`kinematic` against `kinematic, stops allowed`).",
         "",
-        "| model | " + " | ".join(RANKINGS) + " |",
-        "|---|" + "---|" * len(RANKINGS),
+        "| model | " + " | ".join(RANKINGS) + " | moved |",
+        "|---|" + "---|" * (len(RANKINGS) + 1),
     ]
     for r in rows:
         cells = []
         for how in RANKINGS:
             v, t = (r["splits"][s]["focal"]["minFDE@1"][how] for s in ("val", "test"))
             cells.append(f"{v:.2f} / {t:.2f}, {r['behaviour'][how]}")
+        moved = [
+            sum(r["splits"][s][who].get("moved", 0) for s in ("val", "test"))
+            for who in ("focal", "scored")
+        ]
+        cells.append(f"{moved[0]} / {moved[1]}")
         lines.append(f"| {r['model']} | " + " | ".join(cells) + " |")
     lines += [
         "",
         "The share of the agents free (no junction and no agent ahead in reach / no agent "
-        "ahead), on the first model's inputs (the same scenes for all):",
+        "ahead) and going (a junction in reach, no agent ahead, at least "
+        f"{GOING_SPEED:g} m/s and braking by no more than {-GOING_ACCEL:g} m/s^2), on the "
+        "first model's inputs (the same scenes for all):",
         "",
         "| split | focal | scored |",
         "|---|---|---|",
@@ -175,7 +243,11 @@ def tables(rows: list[dict], cmd: str) -> str:
     for s in ("val", "test"):
         f = [rows[0]["splits"][s][who]["free"] for who in ("focal", "scored")]
         lines.append(
-            f"| {s} | " + " | ".join(f"{x['junctions']:.0%} / {x['agents']:.0%}" for x in f) + " |"
+            f"| {s} | "
+            + " | ".join(
+                f"{x['junctions']:.0%} / {x['agents']:.0%}, going {x['going']:.0%}" for x in f
+            )
+            + " |"
         )
     return "\n".join(lines) + "\n"
 

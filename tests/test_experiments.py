@@ -857,8 +857,9 @@ def test_the_kinematic_anchor_experiment_ranks_as_the_library_and_free_agents_by
     model = SimpleNamespace(temperature=1.0, top_mode_temperature=2.0)
     end = np.array([[58.0, 0.0]])
 
-    def anchors(junctions: bool, agents: bool) -> dict[str, Anchor]:
+    def anchors(junctions: bool, agents: bool, going: bool = False) -> dict[str, Anchor]:
         return {
+            "default": Anchor(end, np.array([junctions]), np.array([going])),
             "junctions": Anchor(end, np.array([junctions])),
             "agents": Anchor(end, np.array([agents])),
         }
@@ -869,11 +870,43 @@ def test_the_kinematic_anchor_experiment_ranks_as_the_library_and_free_agents_by
     top = {how: ranked_probs(traj, scores, near_junction, model, how) for how in RANKINGS}
     np.testing.assert_allclose(top["expected_error"], learnt)
     np.testing.assert_allclose(top["kinematic"], learnt)
+    np.testing.assert_allclose(top["kinematic, stops allowed"], learnt)
     assert top["kinematic, junctions ignored"].argmax(-1).tolist() == [3]
     free = ranked_probs(traj, scores, anchors(True, True), model, "kinematic")
     assert free.argmax(-1).tolist() == [3]
     for p in (*top.values(), free):
         np.testing.assert_allclose(np.sort(p), np.sort(learnt))
+    # scores that put the mode at rest (0 m) first: going passes over it, stops allowed not
+    resting = np.log(np.array([[0.9, 0.04, 0.03, 0.03]]))
+    assert probabilities(traj, resting, 1.0, "expected_error", 2.0).argmax(-1).tolist() == [0]
+    going = anchors(False, True, going=True)
+    assert ranked_probs(traj, resting, going, model, "kinematic").argmax(-1).tolist() != [0]
+    allowed = ranked_probs(traj, resting, going, model, "kinematic, stops allowed")
+    assert allowed.argmax(-1).tolist() == [0]
+
+
+def test_straight_on_gives_a_going_car_on_the_straight_the_mode_of_its_kinematics():
+    """Three modes of a car heading +x: straight ending 40 m on (the learnt choice),
+    straight ending 58 m on, and a left turn ending near the anchor at (50, 20)."""
+    from experiments.kinematic_anchor import goes_straight, straight_on
+    from hgcrn_jax.anchor import Anchor
+
+    t = np.linspace(0.0, 1.0, 60)[:, None]
+    short = np.concatenate([40.0 * t, 0 * t], -1)
+    far = np.concatenate([58.0 * t, 0 * t], -1)
+    arc = np.linspace(0.0, np.pi / 2, 60)[:, None]
+    turn = np.concatenate([20.0 * np.sin(arc), 20.0 * (1 - np.cos(arc))], -1)
+    traj = np.stack([short, far, turn])[None]  # (1, 3, 60, 2)
+    assert goes_straight(traj).tolist() == [[True, True, False]]
+    probs = np.array([[0.6, 0.3, 0.1]])
+
+    def top(going, end=(60.0, 0.0), p=probs):
+        anchor = Anchor(np.array([end]), np.array([False]), np.array([going]))
+        return straight_on(traj, p, anchor).argmax(-1).tolist()
+
+    assert top(True) == [1] and top(False) == [0]  # only a going car's
+    # a top mode that turns stays, even with the anchor nearer the turn's end
+    assert top(True, end=(20.0, 20.0), p=np.array([[0.1, 0.3, 0.6]])) == [2]
 
 
 def test_the_ranking_benchmark_times_both_rankings_in_turns(trained_run, tmp_path):
