@@ -63,8 +63,8 @@ def lateral_ends(data: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     end = data["target"][..., -1, :][keep]  # (n, 2) scenario frame
     rel = end - pos[keep]
     x, y = np.sum(rel * head[keep], -1), np.sum(rel * side[keep], -1)
-    reach = np.linalg.norm(end, axis=-1)
-    return {"speed": speed[keep], "x": x, "y": y, "from_focal": reach}
+    # the scenario frame is centred on the focal agent now
+    return {"speed": speed[keep], "x": x, "y": y, "from_focal": np.linalg.norm(end, axis=-1)}
 
 
 def prior_table(r: dict[str, np.ndarray], crops: list[float]) -> list[dict]:

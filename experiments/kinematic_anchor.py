@@ -41,7 +41,6 @@ from hgcrn_jax.anchor import (
     GOING_SPEED,
     Anchor,
     kinematic_anchor,
-    kinematic_ends,
     unhindered,
 )
 from hgcrn_jax.checkpoints import quiet_checkpoint_logs
@@ -114,12 +113,12 @@ def ranked_probs(
 
 def anchors_of(data: dict[str, np.ndarray], num_future: int) -> dict[str, Anchor]:
     """The kinematic anchors (S, A) of some scenes: the default, free of junctions and
-    agents ahead (no one marked going), and free of agents ahead only."""
-    end = kinematic_ends(data, num_future)
+    agents ahead (the default with no one marked going), and free of agents ahead only."""
+    default = kinematic_anchor(data, num_future)
     return {
-        "default": kinematic_anchor(data, num_future),
-        "junctions": Anchor(end, unhindered(data, num_future)),
-        "agents": Anchor(end, unhindered(data, num_future, junctions=False)),
+        "default": default,
+        "junctions": default._replace(going=None),
+        "agents": Anchor(default.end, unhindered(data, num_future, junctions=False)),
     }
 
 

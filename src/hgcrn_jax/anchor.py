@@ -73,9 +73,15 @@ def kinematic_ends(data: dict[str, np.ndarray], num_future: int) -> np.ndarray:
     changes at the acceleration of the last snapshot against the one before (0 where a
     step of them is unobserved) and is held at 0 once it gets there; the lateral speed
     is held."""
-    pos, vel, head, side, _ = frames_now(data)
+    frame = frames_now(data)
+    return _ends(frame, accel_now(data, frame[2]), num_future)
+
+
+def _ends(frame: tuple[np.ndarray, ...], accel: np.ndarray, num_future: int) -> np.ndarray:
+    """``kinematic_ends`` from the agents' frames now (``frames_now``) and their
+    accelerations (``accel_now``)."""
+    pos, vel, head, side, _ = frame
     v, v_lat = np.sum(vel * head, -1), np.sum(vel * side, -1)
-    accel = accel_now(data, head)
     t = num_future * STEP_S
     a = np.where(v > 0, accel, 0.0)
     with np.errstate(divide="ignore"):
@@ -157,7 +163,18 @@ def hindrances(
     intersection lane piece and whether another agent observed now lie ahead of each
     (``what_is_ahead``; junctions not looked for without ``junctions``) within reach =
     max(speed x the forecast's span, ``REACH_MIN_M``)."""
-    pos, vel, head, _, headed = frames_now(data)
+    return _hindrances(data, frames_now(data), num_future, junctions, chunk)
+
+
+def _hindrances(
+    data: dict[str, np.ndarray],
+    frame: tuple[np.ndarray, ...],
+    num_future: int,
+    junctions: bool = True,
+    chunk: int = 64,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``hindrances`` with the agents' frames now (``frames_now``) given."""
+    pos, vel, head, _, headed = frame
     reach = np.maximum(np.linalg.norm(vel, axis=-1) * num_future * STEP_S, REACH_MIN_M)
     seen = np.asarray(data["agent_mask"]) & np.asarray(data["agent_valid"][:, -1])
     road = np.isin(data["agent_type"], ROAD_USERS)
@@ -176,11 +193,13 @@ def unhindered(
 
 def kinematic_anchor(data: dict[str, np.ndarray], num_future: int) -> Anchor:
     """The anchor (S, A) of the model inputs of S scenes."""
-    road, junction, ahead = hindrances(data, num_future)
-    _, vel, head, _, _ = frames_now(data)
-    moving = (np.sum(vel * head, -1) >= GOING_SPEED) & (accel_now(data, head) >= GOING_ACCEL)
+    frame = frames_now(data)  # each agent's frame and acceleration, once for all three
+    _, vel, head, _, _ = frame
+    accel = accel_now(data, head)
+    road, junction, ahead = _hindrances(data, frame, num_future)
+    moving = (np.sum(vel * head, -1) >= GOING_SPEED) & (accel >= GOING_ACCEL)
     going = road & junction & ~ahead & moving
-    return Anchor(kinematic_ends(data, num_future), road & ~junction & ~ahead, going)
+    return Anchor(_ends(frame, accel, num_future), road & ~junction & ~ahead, going)
 
 
 def anchor_for(how: str, data: dict[str, np.ndarray], num_future: int) -> Anchor | None:
