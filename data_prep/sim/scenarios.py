@@ -52,7 +52,7 @@ class WindowConfig:
     # the map is cropped around the focal agent's observed history only (never its
     # future): ``map_radius`` of every observed position. It covers the largest lane
     # radius of any preset plus the crop index's point spacing (tests check it).
-    map_radius: float = 110.0
+    map_radius: float = 160.0
 
 
 @dataclass(frozen=True)
