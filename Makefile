@@ -50,10 +50,10 @@ $(DATA)/test/manifest.json: | $(STAMP)
 data-check: | $(STAMP)
 	$(BIN)/python -m data_prep.check_determinism --load $(SIM_ARGS)
 
-# Padded graph shards for every split.
+# Padded graph shards for every split, in $(PROC)/<preset> with that preset's graph settings.
 preprocess: $(PROC)/$(PRESET)/test/manifest.json
-$(PROC)/$(PRESET)/test/manifest.json: $(DATA)/test/manifest.json | $(STAMP)
-	$(BIN)/python -m data_prep.preprocess --data $(DATA) --out $(PROC)/$(PRESET) --preset $(PRESET) $(PREP_ARGS)
+$(PROC)/%/test/manifest.json: $(DATA)/test/manifest.json | $(STAMP)
+	$(BIN)/python -m data_prep.preprocess --data $(DATA) --out $(PROC)/$* --preset $* $(PREP_ARGS)
 
 train: $(PROC)/$(PRESET)/test/manifest.json | $(STAMP)
 	$(BIN)/python -m hgcrn_jax.train --data $(PROC)/$(PRESET) --preset $(PRESET) --run-dir $(RUN) $(TRAIN_ARGS)
@@ -65,12 +65,12 @@ eval: | $(STAMP)
 	$(BIN)/python -m hgcrn_jax.eval --run-dir $(RUN) --data $(PROC)/$(PRESET) --split $(EVAL_SPLIT) \
 		--plot-dir $(RUN)/figures --submission $(SUBMISSION)
 
-# The standard recipe (about 2 hours on 2 cores): the tiny preset's data, a wider and
-# deeper model trained three times as long; then its eval and its model folder.
+# The standard recipe, the shipped model's (about 2 hours on 2 cores): its data (the 60 m
+# lane crop), a wider and deeper model trained three times as long; its eval, its model folder.
 STANDARD_RUN ?= runs/standard
-standard: $(PROC)/tiny/test/manifest.json | $(STAMP)
-	$(BIN)/python -m hgcrn_jax.train --data $(PROC)/tiny --preset standard --run-dir $(STANDARD_RUN) $(TRAIN_ARGS)
-	$(BIN)/python -m hgcrn_jax.eval --run-dir $(STANDARD_RUN) --data $(PROC)/tiny --split test \
+standard: $(PROC)/standard/test/manifest.json | $(STAMP)
+	$(BIN)/python -m hgcrn_jax.train --data $(PROC)/standard --preset standard --run-dir $(STANDARD_RUN) $(TRAIN_ARGS)
+	$(BIN)/python -m hgcrn_jax.eval --run-dir $(STANDARD_RUN) --data $(PROC)/standard --split test \
 		--plot-dir $(STANDARD_RUN)/figures --submission $(STANDARD_RUN)/submission_test.parquet
 	$(BIN)/python -m hgcrn_jax.package --run-dir $(STANDARD_RUN) --out $(STANDARD_RUN)/model
 

@@ -9,7 +9,7 @@ dot_general's 2*M*N*K with a scan's body multiplied by its trip count; (b) XLA's
 With remat, "model" FLOPs leave out the recomputed forward pass; "executed" count it.
 
     python -m experiments.bench_model [--presets tiny,av1,av2] [--steps 3]
-    python -m experiments.bench_model --against REV [--presets av2] [--alternations 5]
+    python -m experiments.bench_model --against REV [--presets av2] [--alternations 5] [--name ab]
 
 ``--against`` times this checkout and another git revision in one run, in turns
 (``experiments/ab.py``), and prints the ratio this / REV with its spread.
@@ -174,6 +174,7 @@ def main(argv: list[str] | None = None) -> int:
         alternations=Arg(5, help="A/B turns per side (5)"),
         out=harness.RESULTS,
     )
+    ap.add_argument("--name", default="ab", help="--against's table: OUT/NAME.md and .json")
     args = ap.parse_args(argv)
     if args.against:
         return against(args)
@@ -220,7 +221,7 @@ def against(args) -> int:
             )
         commit = res["commit"]
     harness.write_table(
-        "ab", rows, list(rows[0]), {"against": args.against, "commit": commit}, args.out
+        args.name, rows, list(rows[0]), {"against": args.against, "commit": commit}, args.out
     )
     return 0
 

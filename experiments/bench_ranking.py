@@ -4,9 +4,9 @@ anchor, ``anchor.py``) on the behaviour suite's scenes, the rankings timed in tu
 one process so both face the same machine state.
 
     python -m experiments.bench_ranking [--run-dir src/hgcrn_jax/pretrained/standard]
-        [--a expected_error] [--b kinematic] [--reps 10] [--rounds 5]
+        [--a expected_error] [--b kinematic] [--reps 10] [--rounds 5] [--name ranking_cost]
 
-Writes ``experiments/results/ranking_cost.md`` and ``.json``.
+Writes ``experiments/results/ranking_cost.md`` and ``.json`` (``--name``).
 """
 
 from __future__ import annotations
@@ -31,6 +31,7 @@ def main(argv: list[str] | None = None) -> int:
     add_run_dir_arg(ap, default=Path("src/hgcrn_jax/pretrained/standard"))
     ap.add_argument("--a", default="expected_error", help="side A's model.top_mode")
     ap.add_argument("--b", default="kinematic", help="side B's model.top_mode")
+    ap.add_argument("--name", default="ranking_cost", help="the table: OUT/NAME.md and .json")
     args = ap.parse_args(argv)
     sides = {how: Forecaster(load_model(args.run_dir, top_mode=how)) for how in (args.a, args.b)}
     graph = sides[args.a].model.cfg.graph
@@ -62,7 +63,7 @@ def main(argv: list[str] | None = None) -> int:
         "scenes": f"the behaviour suite's {len(arrays)} scenes, each forecast alone",
         f"time of {args.b} over {args.a} (mean, std over rounds)": ratio,
     }
-    harness.write_table("ranking_cost", rows, list(rows[0]), extra, args.out)
+    harness.write_table(args.name, rows, list(rows[0]), extra, args.out)
     print(f"{args.b} / {args.a}: {ratio[0]:.3f} ± {ratio[1]:.3f}")
     return 0
 

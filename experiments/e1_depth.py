@@ -21,12 +21,13 @@ from pathlib import Path
 import numpy as np
 
 from experiments.harness import add_shared, parser, write_markdown
+from hgcrn_jax.config import Config
 from hgcrn_jax.configs import PRESETS
 from hgcrn_jax.io.av2 import list_scenario_dirs, read_scenario_dir
 from hgcrn_jax.metrics import distance_to_lanes
 from hgcrn_jax.model.losses import ROAD_MARGIN, loss_agents, moving_road_users
 from hgcrn_jax.scenario import STEP_S
-from hgcrn_jax.shards import load_split
+from hgcrn_jax.shards import load_split, read_manifest
 
 HEADER = """# The E1 search-depth cap: how often it binds
 
@@ -153,7 +154,7 @@ def main(argv: list[str] | None = None) -> int:
         "--processed",
         type=Path,
         default=None,
-        help="a preprocessed split of the tiny preset: adds the endpoints' reach table",
+        help="a preprocessed split (any graph settings): adds the endpoints' reach table",
     )
     add_shared(ap, "out", Path("experiments/results/e1_depth.md"))
     args = ap.parse_args(argv)
@@ -162,7 +163,8 @@ def main(argv: list[str] | None = None) -> int:
         speeds["real AV2 sample"] = snapshot_speeds(list_scenario_dirs(args.real))
     md = HEADER.format(limit=args.limit) + report(speeds)
     if args.processed is not None:
-        cfg = PRESETS["tiny"]
+        # the split's own graph settings (its manifest's): any preset's or crop's data
+        cfg = Config.from_dict(read_manifest(args.processed)["config"])
         data = load_split(args.processed, cfg.graph, cfg.graph_hash())
         md += "\n" + reach_report(
             endpoint_reach(data, cfg.graph.lane_radius), args.processed, len(data["agent_mask"])

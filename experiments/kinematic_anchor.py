@@ -10,11 +10,13 @@ six modes, so every K = 6 metric is unchanged:
 - ``kinematic, stops allowed``: the learnt ranking, except that a road user with no
   junction and no other agent ahead within its reach (``anchor.unhindered``) gets the
   mode nearest end_ca (the default before ``going``);
-- ``kinematic`` (``model.top_mode=kinematic``): the same, and a road user that keeps
-  going towards a junction (``anchor.Anchor.going``) never gets a mode at rest first;
-- ``kinematic, straight on``: ``kinematic``, and where a going road user's top mode goes
-  straight (``goes_straight``), the straight mode nearest end_ca: a junction may slow a
-  car for a turn, but nothing it sees asks it to slow on the straight through;
+- ``kinematic`` (``model.top_mode=kinematic``, the shipped model's): the same, and a road
+  user that keeps going towards a junction (``anchor.Anchor.going``) never gets a mode at
+  rest first;
+- ``kinematic, straight on`` (``model.top_mode=straight_on``, the default): ``kinematic``,
+  and where a going road user's top mode goes straight (``anchor.goes_straight``), the
+  straight mode nearest end_ca: a junction may slow a car for a turn, but nothing it sees
+  asks it to slow on the straight through;
 - ``kinematic, junctions ignored``: ``kinematic, stops allowed`` with only agents ahead
   counted.
 
@@ -22,7 +24,10 @@ For each model: minFDE@1 of the focal and of every scored agent on val and test,
 share of them free, and the behaviour suite's checks (``hgcrn_jax.behaviour``).
 
     python -m experiments.kinematic_anchor --run-dir src/hgcrn_jax/pretrained/standard \\
-        runs/quality/kinematic-s0 runs/quality/kinematic-s1 runs/quality/kinematic-s2
+        runs/quality/kinematic-s0 runs/quality/kinematic-s1 runs/quality/kinematic-s2 \\
+        --data data/processed/standard
+
+(``--data``: preprocessed with the models' graph settings; the 60 m lane crop of these.)
 
 Writes ``experiments/results/kinematic_anchor.md`` and ``.json``.
 """
@@ -57,35 +62,6 @@ RANKINGS = (
     "kinematic, straight on",
     "kinematic, junctions ignored",
 )
-STRAIGHT_DEG = 20.0  # a mode's heading at its end within this of its heading at its start
-STRAIGHT_LATERAL_M = 4.0  # and its end within this of the line it starts on
-
-
-def goes_straight(traj: np.ndarray) -> np.ndarray:
-    """traj (..., F, 2) -> (...): the path ends heading within ``STRAIGHT_DEG`` of where
-    its first 0.5 s heads, within ``STRAIGHT_LATERAL_M`` of that line (a path at rest at
-    its end counts as straight)."""
-    n = min(5, traj.shape[-2] - 1)  # 0.5 s at 10 Hz, all of a shorter path
-    first = traj[..., n, :] - traj[..., 0, :]
-    last = traj[..., -1, :] - traj[..., -1 - n, :]
-    unit = first / np.maximum(np.linalg.norm(first, axis=-1, keepdims=True), 1e-6)
-    rel = traj[..., -1, :] - traj[..., 0, :]
-    lateral = np.abs(rel[..., 0] * unit[..., 1] - rel[..., 1] * unit[..., 0])
-    norm = np.linalg.norm(last, axis=-1)
-    cos = np.sum(last * unit, -1) / np.maximum(norm, 1e-6)
-    turned = (cos < np.cos(np.radians(STRAIGHT_DEG))) & (norm > 0.5)
-    return ~turned & (lateral <= STRAIGHT_LATERAL_M)
-
-
-def straight_on(traj: np.ndarray, probs: np.ndarray, anchor: Anchor) -> np.ndarray:
-    """probs (..., K) ranked by ``kinematic`` -> the straight mode nearest the anchor's
-    end first where a going agent's top mode goes straight."""
-    straight = goes_straight(traj)  # (..., K)
-    top_straight = np.take_along_axis(straight, probs.argmax(-1)[..., None], -1)[..., 0]
-    off = np.linalg.norm(traj[..., -1, :] - anchor.end[..., None, :], axis=-1)
-    risk = np.where(straight, off, np.inf)
-    chosen = (anchor.going & top_straight)[..., None]
-    return np.where(chosen, put_first(probs, risk), probs)
 
 
 def ranked_probs(
@@ -100,8 +76,7 @@ def ranked_probs(
     if how == "kinematic":
         return probabilities(traj, scores, t, how, top_t, anchors["default"])
     if how == "kinematic, straight on":
-        ranked = probabilities(traj, scores, t, "kinematic", top_t, anchors["default"])
-        return straight_on(traj, ranked, anchors["default"])
+        return probabilities(traj, scores, t, "straight_on", top_t, anchors["default"])
     if how == "kinematic, stops allowed":
         return probabilities(traj, scores, t, "kinematic", top_t, anchors["junctions"])
     if how == "kinematic, junctions ignored":

@@ -8,18 +8,20 @@ Every (row, seed) is its own run directory under ``--runs``; a finished run (its
 JSONs exist) is not trained again and an interrupted one resumes, so the table can be
 built up over several interrupted runs. Rows are named configurations (``ROWS``): each
 adds one change to the row before it, which is what makes the table a before/after
-record. A row of ``DATA_ROWS`` is the default recipe on another training split, the
-simulator's mix of that name; its val and test are the default's scenes:
+record. A row of ``DATA_ROWS`` is the row it builds on trained on another training split,
+the simulator's mix of that name; its val and test are the default's scenes:
 
     make data DATA=data/sim_free SIM_ARGS="--mix free_roads"
     make preprocess DATA=data/sim_free PROC=data/processed_free
     python -m experiments.quality --rows free_roads --data data/processed_free/tiny
 
-Row lane_reach keeps a larger lane crop (``LANE_REACH``), so its data is preprocessed so:
+The rows before lane_reach, and the standard rows, keep the lane crop of 60 m
+(``tiny.LANE_60``): they train on the standard preset's data (the same graph settings),
 
-    make preprocess PROC=data/processed_reach PREP_ARGS="--set graph.lane_radius=150 \
-        --set graph.max_lanes=896 --set graph.max_e0=960 --set graph.max_map_edges=960"
-    python -m experiments.quality --rows lane_reach --data data/processed_reach/tiny
+    make preprocess PRESET=standard
+    python -m experiments.quality --rows kinematic standard --data data/processed/standard
+
+lane_reach and the rows on it, the tiny preset's crop of 150 m, on ``make preprocess``'s.
 """
 
 from __future__ import annotations
@@ -31,10 +33,12 @@ from pathlib import Path
 import numpy as np
 
 from experiments.harness import grid, parser, resume, run_cells, write_results
+from hgcrn_jax.anchor import ANCHORED
 from hgcrn_jax.calibration import TOP_MODE_FITTED_ON, recalibrate
 from hgcrn_jax.checkpoints import quiet_checkpoint_logs
 from hgcrn_jax.config import override
 from hgcrn_jax.configs import preset
+from hgcrn_jax.configs.tiny import LANE_60
 from hgcrn_jax.fsutil import write_json_atomic
 from hgcrn_jax.metrics import METRIC_COLUMNS, OFFROAD_DISTANCE
 from hgcrn_jax.provenance import read_environment
@@ -42,9 +46,12 @@ from hgcrn_jax.runs import CALIBRATION_FILE, CONFIG_FILE, load_calibration, trai
 from hgcrn_jax.scoring import evaluate
 from hgcrn_jax.training import train
 
-# lane_reach's lane crop and its lane budgets (the 99th percentile of 200 training scenes);
-# it trains on data preprocessed so (``PREP_ARGS``: each as ``--set``)
-LANE_REACH = "graph.lane_radius=150 graph.max_lanes=896 graph.max_e0=960 graph.max_map_edges=960"
+# lane_reach's lane crop and its lane budgets: the tiny preset's (the 99th percentile of
+# 600 training scenes), set against the 60 m of the rows before it
+LANE_REACH = " ".join(
+    f"graph.{k}={getattr(preset('tiny').graph, k):g}"
+    for k in ("lane_radius", "max_lanes", "max_e0", "max_map_edges")
+)
 
 # Each row adds one change to the row before it (or to the row it names), from the
 # paper's decoder and loss on the data as it is now to the default recipe.
@@ -110,6 +117,12 @@ STEPS: list[tuple[str, str, str] | tuple[str, str, str, str]] = [
         "kinematic_rank",
     ),
     (
+        "straight_on",
+        "model.top_mode=straight_on",
+        "lane_reach + the top mode of a road user that keeps going towards a junction, where"
+        " it goes straight: the straight mode nearest its constant-acceleration endpoint",
+    ),
+    (
         "worlds",
         "model.decoder=worlds train.wta=scene model.follow=world",
         "kinematic + one score per world from a scene-level head, joint"
@@ -156,16 +169,21 @@ STEPS: list[tuple[str, str, str] | tuple[str, str, str, str]] = [
         "top_mode",
     ),
 ]
-DEFAULT_ROW = "kinematic_rank"  # the default recipe: what `make train` trains
+DEFAULT_ROW = "straight_on"  # the default recipe: what `make train` trains
 # rows whose change is a prediction-time choice only (model.top_mode, model.follow): the
 # same gradient steps as the row named, so they score that row's runs (``run_folder``);
 # model.follow also enters training's validation, so they keep that row's best checkpoint
 # and its calibration
-SCORED_ON = {"kinematic_rank": "kinematic", "worlds_yield": "worlds_marginal"}
-# rows of the default recipe trained on another mix of the simulator (``simulate --mix``,
+SCORED_ON = {
+    "kinematic_rank": "kinematic",
+    "straight_on": "lane_reach",
+    "worlds_yield": "worlds_marginal",
+}
+# rows of the row they build on trained on another mix of the simulator (``simulate --mix``,
 # ``data_prep/sim/catalog.py``: MIXES): row -> mix
 DATA_ROWS = {"free_roads": "free_roads"}
-PAPER = [  # every default the rows below change, set back to the paper's
+PAPER = [  # every default the rows below change, set back to the paper's (and 60 m lanes)
+    *LANE_60,
     "model.decoder=paper",
     "model.local_motion=false",
     "train.score_loss=max_margin",
@@ -190,16 +208,28 @@ def _rows() -> dict[str, tuple[str, list[str], str]]:
 
 
 ROWS: dict[str, tuple[str, list[str], str]] = _rows()
-# The standard recipe (``make standard``): the default recipe, wider, deeper and trained
-# three times as long; a row of the same table so that it is scored the same way.
+# The standard recipe (``make standard``), the shipped model's: kinematic_rank (the default
+# recipe when it was trained), wider, deeper and trained three times as long; a row of the
+# same table so that it is scored the same way.
 STANDARD_ROW = "standard"
-ROWS[STANDARD_ROW] = ("standard", [], "the default at d=64, 3 GCM layers, 24 epochs, lr 1e-3")
+ROWS[STANDARD_ROW] = (
+    "standard",
+    [],
+    "kinematic_rank at d=64, 3 GCM layers, 24 epochs, lr 1e-3 (the shipped model's recipe)",
+)
 # The standard recipe as it was shipped before the kinematic decoder and model.follow: the
 # before of the standard row (its runs are measured before and not kept).
 ROWS["standard_lanes"] = (
     "standard",
     ["model.decoder=lanes", "model.follow=none"],
     "standard before: lane_candidates' decoder, no mode held behind its leader",
+)
+# The standard recipe at the default recipe's lane crop and ranking: what the standard
+# preset becomes once it is trained so and measured against the row above.
+ROWS["standard_reach"] = (
+    "standard",
+    [*LANE_REACH.split(), "model.top_mode=straight_on"],
+    "standard at the default's 150 m lane crop, ranked by straight_on",
 )
 METRICS = METRIC_COLUMNS
 PAIRED = "ranked_by_probability"  # a row's runs scored again with model.top_mode=probability
@@ -275,7 +305,7 @@ def run_one(name: str, seed: int, data: Path, runs: Path, log, real: Path | None
             for k, v in where.items()
         }
         stale = True
-    if how == "kinematic" and (stale or LEARNT_RANK not in res):
+    if how in ANCHORED and (stale or LEARNT_RANK not in res):
         # the same network ranked by the learnt scores alone: the anchor's before/after
         res[LEARNT_RANK] = {
             k: evaluate(run, v, log=quiet, top_mode="expected_error", follow=follow)["metrics"]
@@ -446,14 +476,18 @@ def main(argv: list[str] | None = None) -> int:
         "and road_all each build on top_mode, lane_candidates on lane_goals, kinematic on "
         "lane_candidates, worlds on kinematic, worlds_marginal on worlds, worlds_collision on "
         "worlds_marginal; lane_reach is kinematic_rank with lane pieces kept 150 m around "
-        "the focal agent, not 60 m (data preprocessed so); free_roads is the default recipe "
-        "trained on the simulator's "
+        "the focal agent, not 60 m (the tiny preset's crop now; every row before it and "
+        "the standard rows keep 60 m; its runs train on the embedded data with maps "
+        "cropped 160 m around the focal agent's history, not 110 m, on which the 60 m "
+        "graphs are the same shards), straight_on ranks lane_reach's runs with "
+        "`model.top_mode=straight_on`; free_roads is kinematic_rank trained on the "
+        "simulator's "
         "mix `free_roads` (`data_prep/sim/catalog.py`: a fifth of the training split from "
         "a generated quarter of free-flowing streets; val and test the same scenes as every "
         "other row's). The default "
         f"recipe (what `make train` trains): {DEFAULT_ROW}; {STANDARD_ROW} is the standard "
-        "recipe (`make standard`: the standard preset, the default recipe at d=64, 3 GCM "
-        "layers and 24 epochs). The @1 columns of "
+        "recipe (`make standard`: the standard preset, kinematic_rank at d=64, 3 GCM "
+        "layers and 24 epochs, the shipped model's). The @1 columns of "
         + (", ".join(fitted) or "no row")
         + " weigh the top mode's risk by softmax(scores / T_top), T_top fitted on all of "
         "val (`calibration.fit_top_mode_temperature`; their `T_top = T` row: the same runs "

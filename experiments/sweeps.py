@@ -10,6 +10,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from hgcrn_jax.configs.tiny import LANE_60
+
 
 @dataclass(frozen=True)
 class Variant:
@@ -117,9 +119,10 @@ ENSEMBLE = Sweep(
 
 SWEEPS: dict[str, Sweep] = {s.name: s for s in (MODELING, COMPONENTS, ENSEMBLE)}
 
-# --quick: a whole sweep at toy size (16 features, one operator, 3 steps) in a few
+# --quick: a whole sweep at toy size (60 m lanes, 16 features, one operator, 3 steps) in a few
 # minutes: what the tests run
 QUICK = (
+    *LANE_60,
     "model.hidden=16",
     "model.num_gcm_layers=1",
     "train.batch_size=4",

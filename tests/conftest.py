@@ -10,6 +10,7 @@ import pytest
 
 from hgcrn_jax.config import override
 from hgcrn_jax.configs import preset
+from hgcrn_jax.configs.tiny import LANE_60
 from hgcrn_jax.hostenv import use_xla_flags
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -69,9 +70,13 @@ def tiny_sim(sumo_available, tmp_path_factory):
     return res, net
 
 
+# the tests' graphs keep the 60 m lane crop (smaller arrays than the tiny preset's 150 m);
+# a CLI call on the shared data passes it as SMALL_GRAPH
+SMALL_GRAPH = [arg for s in LANE_60 for arg in ("--set", s)]
 SMALL = override(
     preset("tiny"),
     [
+        *LANE_60,
         "model.hidden=16",
         "model.num_gcm_layers=1",
         "train.batch_size=4",

@@ -9,7 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scenes import model_inputs as scene
 
-from hgcrn_jax.anchor import Anchor, comes_to_rest, kinematic_anchor, unhindered
+from hgcrn_jax.anchor import Anchor, comes_to_rest, goes_straight, kinematic_anchor, unhindered
 from hgcrn_jax.prediction import probabilities, rank_top_mode
 
 F = 60
@@ -205,3 +205,37 @@ def test_the_anchor_is_where_the_kinematic_decoders_prior_path_ends(agents, unse
         data["agent_disp_valid"][0, 0, unseen, 2] = False
     want = np.asarray(kinematic_paths(data, F))[..., -1, :]
     np.testing.assert_allclose(kinematic_anchor(data, F).end, want, atol=2e-3, rtol=1e-5)
+
+
+def test_straight_on_gives_a_going_car_on_the_straight_the_mode_of_its_kinematics():
+    """Three modes of a car heading +x: straight ending 40 m on (the learnt choice),
+    straight ending 58 m on, and a left turn ending at (20, 20); the anchor at (60, 0)."""
+    t = np.linspace(0.0, 1.0, 60)[:, None]
+    short = np.concatenate([40.0 * t, 0 * t], -1)
+    far = np.concatenate([58.0 * t, 0 * t], -1)
+    arc = np.linspace(0.0, np.pi / 2, 60)[:, None]
+    turn = np.concatenate([20.0 * np.sin(arc), 20.0 * (1 - np.cos(arc))], -1)
+    traj = np.stack([short, far, turn])[None]  # (1, 3, 60, 2)
+    assert goes_straight(traj).tolist() == [[True, True, False]]
+    probs = np.array([[0.6, 0.3, 0.1]])
+
+    def top(how, going, end=(60.0, 0.0), p=probs):
+        anchor = Anchor(np.array([end]), np.array([False]), np.array([going]))
+        return rank_top_mode(traj, p, how, anchor=anchor).argmax(-1).tolist()
+
+    assert top("kinematic", True) == [0]  # the learnt choice, as kinematic ranks it
+    assert top("straight_on", True) == [1] and top("straight_on", False) == [0]
+    # a top mode that turns stays, even with the anchor nearer the turn's end
+    assert top("straight_on", True, end=(20.0, 20.0), p=np.array([[0.1, 0.3, 0.6]])) == [2]
+    # the set of probabilities stays
+    np.testing.assert_allclose(
+        np.sort(
+            rank_top_mode(
+                traj,
+                probs,
+                "straight_on",
+                anchor=Anchor(np.array([[60.0, 0.0]]), np.array([False]), np.array([True])),
+            )
+        ),
+        np.sort(probs),
+    )

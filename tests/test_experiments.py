@@ -28,7 +28,7 @@ def test_the_quality_tables_default_row_is_what_make_train_trains():
     """The row the quality table calls the default recipe is the tiny preset as shipped:
     changing a default without the table (or the table without the default) fails here."""
     from data_prep.sim.catalog import MIXES
-    from experiments.quality import DATA_ROWS, DEFAULT_ROW, ROWS, STANDARD_ROW
+    from experiments.quality import DATA_ROWS, DEFAULT_ROW, ROWS, STANDARD_ROW, STEPS
     from hgcrn_jax.config import override
     from hgcrn_jax.configs import preset
 
@@ -39,17 +39,21 @@ def test_the_quality_tables_default_row_is_what_make_train_trains():
     for name, (b, e, _) in ROWS.items():
         if name != DEFAULT_ROW and name not in DATA_ROWS:
             assert override(preset(b), e) != preset("tiny"), name
+    after = {step[0]: step[3] for step in STEPS if len(step) == 4}
     for name, mix in DATA_ROWS.items():
-        assert ROWS[name][:2] == ROWS[DEFAULT_ROW][:2] and mix in MIXES and mix != "default"
+        assert ROWS[name][:2] == ROWS[after[name]][:2] and mix in MIXES and mix != "default"
     # the standard row is what `make standard` trains (--preset standard, no overrides):
-    # the tiny default, only larger, as its description says
+    # the row its description names (the shipped model's recipe), only larger
     base, extra, text = ROWS[STANDARD_ROW]
     assert (base, extra) == ("standard", [])
-    standard, tiny = preset("standard"), preset("tiny")
-    assert standard.graph == tiny.graph
+    standard = preset("standard")
+    small = override(preset(ROWS[text.split()[0]][0]), ROWS[text.split()[0]][1])
+    assert standard.graph == small.graph
     assert (
-        replace(standard.model, hidden=tiny.model.hidden, num_gcm_layers=tiny.model.num_gcm_layers)
-        == tiny.model
+        replace(
+            standard.model, hidden=small.model.hidden, num_gcm_layers=small.model.num_gcm_layers
+        )
+        == small.model
     )
     said = re.search(r"d=(\d+), (\d+) GCM layers, (\d+) epochs, lr ([0-9.e-]+)", text)
     assert said, text
@@ -156,13 +160,13 @@ def test_the_e1_depth_report_places_true_endpoints_and_keeps_hand_written_notes(
     """A piece of any lane is never farther than the nearest reachable node (the nodes
     are midpoints of the scene's pieces); a section written by hand after the report
     survives a rewrite, the report's own sections are not doubled."""
+    from conftest import SMALL
+
     from experiments.e1_depth import endpoint_reach
     from experiments.e1_depth import main as e1_main
-    from hgcrn_jax.configs import preset
     from hgcrn_jax.shards import load_split
 
-    g = preset("tiny").graph
-    r = endpoint_reach(load_split(tiny_processed / "train", g, preset("tiny").graph_hash()), 60.0)
+    r = endpoint_reach(load_split(tiny_processed / "train", SMALL.graph, SMALL.graph_hash()), 60.0)
     assert len(r["any"]) > 10 and np.all(r["any"] <= r["reachable"] + 1e-4)
     out = tmp_path / "e1.md"
     out.write_text("old report\n\n## Notes by hand\n\nkeep me\n")
@@ -286,7 +290,7 @@ def test_the_temperature_fit_report_scores_both_fits(trained_run, tiny_processed
     rows = [r for r in out.read_text().splitlines() if r.startswith(f"| {trained_run} |")]
     assert [r.split(" | ")[1] for r in rows] == [
         "plain softmax (training)",
-        "ranked (kinematic)",  # the tiny preset's model.top_mode
+        "ranked (straight_on)",  # the tiny preset's model.top_mode
     ]
     for r in rows:
         temp, *metrics = (float(c) for c in r.strip(" |").split(" | ")[2:])
@@ -883,30 +887,6 @@ def test_the_kinematic_anchor_experiment_ranks_as_the_library_and_free_agents_by
     assert ranked_probs(traj, resting, going, model, "kinematic").argmax(-1).tolist() != [0]
     allowed = ranked_probs(traj, resting, going, model, "kinematic, stops allowed")
     assert allowed.argmax(-1).tolist() == [0]
-
-
-def test_straight_on_gives_a_going_car_on_the_straight_the_mode_of_its_kinematics():
-    """Three modes of a car heading +x: straight ending 40 m on (the learnt choice),
-    straight ending 58 m on, and a left turn ending near the anchor at (50, 20)."""
-    from experiments.kinematic_anchor import goes_straight, straight_on
-    from hgcrn_jax.anchor import Anchor
-
-    t = np.linspace(0.0, 1.0, 60)[:, None]
-    short = np.concatenate([40.0 * t, 0 * t], -1)
-    far = np.concatenate([58.0 * t, 0 * t], -1)
-    arc = np.linspace(0.0, np.pi / 2, 60)[:, None]
-    turn = np.concatenate([20.0 * np.sin(arc), 20.0 * (1 - np.cos(arc))], -1)
-    traj = np.stack([short, far, turn])[None]  # (1, 3, 60, 2)
-    assert goes_straight(traj).tolist() == [[True, True, False]]
-    probs = np.array([[0.6, 0.3, 0.1]])
-
-    def top(going, end=(60.0, 0.0), p=probs):
-        anchor = Anchor(np.array([end]), np.array([False]), np.array([going]))
-        return straight_on(traj, p, anchor).argmax(-1).tolist()
-
-    assert top(True) == [1] and top(False) == [0]  # only a going car's
-    # a top mode that turns stays, even with the anchor nearer the turn's end
-    assert top(True, end=(20.0, 20.0), p=np.array([[0.1, 0.3, 0.6]])) == [2]
 
 
 def test_the_ranking_benchmark_times_both_rankings_in_turns(trained_run, tmp_path):

@@ -151,7 +151,8 @@ from hgcrn_jax.config import override
 from hgcrn_jax.configs import preset
 from hgcrn_jax.input_pipeline import ShardSource, stream_batches
 from hgcrn_jax.batching import fit_edge_budgets
-cfg = override(preset("tiny"), ["train.batch_size=4"])
+from hgcrn_jax.configs.tiny import LANE_60
+cfg = override(preset("tiny"), [*LANE_60, "train.batch_size=4"])
 src = ShardSource.open(Path(sys.argv[1]), cfg.graph, cfg.graph_hash())
 budgets = fit_edge_budgets(src.sample(16), 4)
 n = sum(1 for _ in stream_batches(src, budgets, 0, 0, buffer=2))

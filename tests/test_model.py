@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import SMALL
+from conftest import SMALL, SMALL_GRAPH
 
 from hgcrn_jax.config import override
 from hgcrn_jax.configs import preset
@@ -381,6 +381,7 @@ def test_kill_during_training_then_resume(tiny_processed, tmp_path, capsys):
         str(run),
         "--preset",
         "tiny",
+        *SMALL_GRAPH,
         *sum(
             (
                 ["--set", s]
@@ -991,7 +992,7 @@ def test_the_train_cli_refuses_a_run_directory_another_training_holds(
 
     run = tmp_path / "run"
     argv = ["--data", str(tiny_processed), "--run-dir", str(run), "--preset", "tiny"]
-    argv += ["--set", "model.hidden=16", "--set", "train.batch_size=4"]
+    argv += [*SMALL_GRAPH, "--set", "model.hidden=16", "--set", "train.batch_size=4"]
     with run_lock(run):
         assert main(argv) == 2
     err = capsys.readouterr().err

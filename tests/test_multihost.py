@@ -53,7 +53,8 @@ from hgcrn_jax.shards import load_split
 from hgcrn_jax.train_step import Trainer
 from hgcrn_jax.training import train
 
-cfg = override(preset("tiny"), ["model.hidden=16", "model.num_gcm_layers=1",
+from hgcrn_jax.configs.tiny import LANE_60
+cfg = override(preset("tiny"), [*LANE_60, "model.hidden=16", "model.num_gcm_layers=1",
                                 "train.batch_size=4", "train.warmup_steps=2"])
 run_cfg = override(cfg, ["train.epochs=3", "train.max_steps=2", "train.checkpoint_every=2",
                          "train.input=stream"])

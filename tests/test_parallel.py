@@ -37,7 +37,8 @@ def update_diff(before, a, b):
     na = float(np.linalg.norm(ua))
     return float(np.linalg.norm(ub - ua)) / na if na else float(np.linalg.norm(ub) > 0)
 
-cfg = override(preset("tiny"), ["model.hidden=16", "model.num_gcm_layers=1",
+from hgcrn_jax.configs.tiny import LANE_60
+cfg = override(preset("tiny"), [*LANE_60, "model.hidden=16", "model.num_gcm_layers=1",
                                 "train.batch_size=4", "train.warmup_steps=2"])
 data = load_split(Path(sys.argv[1]), cfg.graph, cfg.graph_hash())
 one, two = full_budgets(data, 4), replace(full_budgets(data, 2), devices=2)

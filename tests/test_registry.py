@@ -7,7 +7,7 @@ import json
 from pathlib import Path
 
 import pytest
-from conftest import SMALL
+from conftest import SMALL, SMALL_GRAPH
 
 from hgcrn_jax.model import registry
 
@@ -45,7 +45,7 @@ def test_a_part_from_outside_the_package_trains_is_recorded_and_evaluates(
     plugin.parent.mkdir()
     plugin.write_text(PLUGIN)
     run = tmp_path / "run"
-    argv = ["--data", str(tiny_processed), "--run-dir", str(run), "--preset", "tiny"]
+    argv = ["--data", str(tiny_processed), "--run-dir", str(run), "--preset", "tiny", *SMALL_GRAPH]
     sets = [f"model.hidden={SMALL.model.hidden}", "model.num_gcm_layers=1", "train.batch_size=4"]
     sets += ["train.max_steps=2", "train.warmup_steps=1", "model.conv=halved"]
     for s in sets:

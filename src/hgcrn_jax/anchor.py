@@ -16,7 +16,11 @@ reach — never gets a top mode that comes to rest (``comes_to_rest``) where one
 modes does not. Nothing in its history or ahead of it asks it to stop, and in the
 simulator too such cars rarely stop (``experiments/results/diagnosis.md``: 0-15 % by
 speed); the junction is why they may slow, for a turn, so the learnt ranking chooses
-among the modes that move. It looks only at what the model sees: the history now and
+among the modes that move. ``model.top_mode=straight_on`` goes one step further: where a
+going road user's top mode goes straight through (``goes_straight``), it becomes the
+straight mode whose endpoint is nearest the constant-acceleration endpoint. The junction
+may slow a car for a turn, but nothing it sees asks it to slow on the straight, and the
+scene gives no signal states. It looks only at what the model sees: the history now and
 the lane crop (``graph.lane_radius``); nothing beyond the crop counts as ahead. Numpy
 only, so that an artifact ranks as the live model does without the model's code.
 """
@@ -39,6 +43,12 @@ GOING_SPEED = 5.0  # m/s along the heading: at least this, a road user that keep
 GOING_ACCEL = -0.5  # m/s^2: braking harder than this, it may be stopping
 REST_SPEED = 1.0  # m/s over the last REST_STEPS of a mode: it comes to rest
 REST_STEPS = 5
+STRAIGHT_DEG = 20.0  # a mode's heading at its end within this of its heading at its start
+STRAIGHT_LATERAL_M = 4.0  # and its end within this of the line it starts on
+
+
+# the model.top_mode rankings that read an Anchor
+ANCHORED = ("kinematic", "straight_on")
 
 
 class Anchor(NamedTuple):
@@ -63,6 +73,22 @@ def comes_to_rest(traj: np.ndarray) -> np.ndarray:
     steps = min(REST_STEPS, traj.shape[-2] - 1)
     last = traj[..., -1, :] - traj[..., -1 - steps, :]
     return np.linalg.norm(last, axis=-1) < REST_SPEED * steps * STEP_S
+
+
+def goes_straight(traj: np.ndarray) -> np.ndarray:
+    """traj (..., F, 2) metres -> (...): the path ends heading within ``STRAIGHT_DEG`` of
+    where its first 0.5 s heads, within ``STRAIGHT_LATERAL_M`` of that line (a path at
+    rest at its end counts as straight)."""
+    n = min(5, traj.shape[-2] - 1)  # 0.5 s at 10 Hz, all of a shorter path
+    first = traj[..., n, :] - traj[..., 0, :]
+    last = traj[..., -1, :] - traj[..., -1 - n, :]
+    unit = first / np.maximum(np.linalg.norm(first, axis=-1, keepdims=True), 1e-6)
+    rel = traj[..., -1, :] - traj[..., 0, :]
+    lateral = np.abs(rel[..., 0] * unit[..., 1] - rel[..., 1] * unit[..., 0])
+    norm = np.linalg.norm(last, axis=-1)
+    cos = np.sum(last * unit, -1) / np.maximum(norm, 1e-6)
+    turned = (cos < np.cos(np.radians(STRAIGHT_DEG))) & (norm > 0.5)
+    return ~turned & (lateral <= STRAIGHT_LATERAL_M)
 
 
 def kinematic_ends(data: dict[str, np.ndarray], num_future: int) -> np.ndarray:
@@ -204,4 +230,4 @@ def kinematic_anchor(data: dict[str, np.ndarray], num_future: int) -> Anchor:
 
 def anchor_for(how: str, data: dict[str, np.ndarray], num_future: int) -> Anchor | None:
     """The anchor ``model.top_mode=how`` needs of these scenes, None where it needs none."""
-    return kinematic_anchor(data, num_future) if how == "kinematic" else None
+    return kinematic_anchor(data, num_future) if how in ANCHORED else None

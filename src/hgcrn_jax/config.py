@@ -101,7 +101,7 @@ class GraphConfig:
 # by ``model.registry.check`` when a model is built, since plugins can add to them
 CHOICES: dict[str, tuple[str, ...]] = {
     "model.norm": ("nodes", "all", "none"),
-    "model.top_mode": ("expected_error", "kinematic", "probability"),
+    "model.top_mode": ("straight_on", "kinematic", "expected_error", "probability"),
     "model.follow": ("kinematic", "world", "yield", "none"),
     "model.dtype": ("float32", "bfloat16"),
     "train.score_loss": ("max_margin", "cross_entropy"),
@@ -260,11 +260,13 @@ class ModelConfig:
         remat: recompute each snapshot's activations in the backward pass (less memory
             for some more compute).
         top_mode: which mode gets the highest probability (the @1 forecast):
-            kinematic (the default): expected_error, except that a road user with no
-            junction and no other agent ahead within its reach gets the mode nearest
-            its own constant-acceleration endpoint, and one that keeps going towards a
-            junction (moving, not braking, no one ahead) no mode at rest (``anchor``);
-            expected_error, the
+            straight_on (the default): kinematic, and a road user that keeps going
+            towards a junction whose top mode goes straight gets the straight mode
+            nearest its constant-acceleration endpoint; kinematic: expected_error,
+            except that a road user with no junction and no other agent ahead within
+            its reach gets the mode nearest its own constant-acceleration endpoint, and
+            one that keeps going towards a junction (moving, not braking, no one ahead)
+            no mode at rest (``anchor``); expected_error, the
             one nearest the others' endpoints on average under the forecast's own
             probabilities (a minimum-Bayes-risk choice); or probability, the most
             probable (the paper's). An inference-time choice
@@ -296,7 +298,7 @@ class ModelConfig:
     norm: str = "nodes"
     local_motion: bool = True
     remat: bool = False
-    top_mode: str = "kinematic"
+    top_mode: str = "straight_on"
     follow: str = "kinematic"
     dtype: str = "float32"
 

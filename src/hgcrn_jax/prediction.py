@@ -18,9 +18,9 @@ import jax
 import numpy as np
 
 from hgcrn_jax import schema
-from hgcrn_jax.anchor import Anchor, comes_to_rest
+from hgcrn_jax.anchor import ANCHORED, Anchor, comes_to_rest, goes_straight
 from hgcrn_jax.batching import EdgeBudgets, eval_batches
-from hgcrn_jax.config import Config
+from hgcrn_jax.config import CHOICES, Config
 from hgcrn_jax.scenario import STEP_S
 
 Predict = Callable[[Any, dict[str, np.ndarray]], tuple[Any, Any]]
@@ -132,24 +132,34 @@ def rank_top_mode(
     the agents ``anchor`` (``anchor.Anchor``, indexed as traj's leading axes) marks free:
     there the mode whose endpoint is nearest the agent's constant-acceleration endpoint;
     and for those it marks ``going``, the modes that come to rest are passed over where
-    another is left (``anchor.comes_to_rest``). The two modes swap probabilities, so the
-    set of K probabilities, and every K = 6 metric except through the Brier term of the
-    best mode, is unchanged."""
+    another is left (``anchor.comes_to_rest``). ``straight_on`` is ``kinematic``, and
+    where a going agent's top mode goes straight (``anchor.goes_straight``), the straight
+    mode nearest its constant-acceleration endpoint. The two modes swap probabilities, so
+    the set of K probabilities, and every K = 6 metric except through the Brier term of
+    the best mode, is unchanged."""
     if how == "probability":
         return probs
-    if how not in ("expected_error", "kinematic"):
-        raise ValueError(f"model.top_mode={how!r}: expected_error, kinematic or probability")
+    if how not in ("expected_error", *ANCHORED):
+        raise ValueError(f"model.top_mode={how!r}: one of {', '.join(CHOICES['model.top_mode'])}")
     risk = endpoint_risk(traj, probs if weights is None else weights)
-    if how == "kinematic":
-        if anchor is None:
-            raise ValueError("model.top_mode=kinematic needs the agents' anchor.Anchor")
-        off = np.linalg.norm(traj[..., -1, :] - anchor.end[..., None, :], axis=-1)  # (..., K)
-        risk = np.where(anchor.free[..., None], off, risk)
-        if anchor.going is not None:  # a road user that keeps going: not a mode at rest
-            rest = comes_to_rest(traj)  # (..., K)
-            drop = anchor.going[..., None] & rest & ~rest.all(-1, keepdims=True)
-            risk = np.where(drop, np.inf, risk)
-    return put_first(probs, risk)
+    if how == "expected_error":
+        return put_first(probs, risk)
+    if anchor is None:
+        raise ValueError(f"model.top_mode={how} needs the agents' anchor.Anchor")
+    off = np.linalg.norm(traj[..., -1, :] - anchor.end[..., None, :], axis=-1)  # (..., K)
+    risk = np.where(anchor.free[..., None], off, risk)
+    if anchor.going is not None:  # a road user that keeps going: not a mode at rest
+        rest = comes_to_rest(traj)  # (..., K)
+        drop = anchor.going[..., None] & rest & ~rest.all(-1, keepdims=True)
+        risk = np.where(drop, np.inf, risk)
+    ranked = put_first(probs, risk)
+    if how == "kinematic" or anchor.going is None:
+        return ranked
+    # straight on: a going agent whose top mode goes straight, by its kinematics
+    straight = goes_straight(traj)  # (..., K)
+    top_straight = np.take_along_axis(straight, ranked.argmax(-1)[..., None], -1)[..., 0]
+    chosen = (anchor.going & top_straight)[..., None]
+    return np.where(chosen, put_first(ranked, np.where(straight, off, np.inf)), ranked)
 
 
 def endpoint_risk(traj: np.ndarray, weights: np.ndarray) -> np.ndarray:

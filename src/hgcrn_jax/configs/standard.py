@@ -1,17 +1,20 @@
-"""The standard recipe, the shipped model's: the tiny preset's graphs (the same
-preprocessed data), a model twice as wide with the paper's three operators, trained three
-times as long (``make standard`` trains it, evaluates it and packages it)."""
+"""The standard recipe, the shipped model's: the tiny preset before its lane crop grew to
+150 m (the 60 m crop, ``tiny.LANE_60``) with the ranking of then (``model.top_mode=
+kinematic``), a model twice as wide with the paper's three operators, trained three times
+as long (``make standard`` preprocesses its data, trains it, evaluates it and packages it).
+It moves to the tiny preset's crop and ranking when it is trained again so: a run of it
+takes 2.5-3.8 hours on 2 CPU cores."""
 
 from dataclasses import replace
 
-from hgcrn_jax.config import Config
+from hgcrn_jax.config import Config, override
 from hgcrn_jax.configs import tiny
 
 NAME = "standard"
 
 
 def get_config() -> Config:
-    base = tiny.get_config()
+    base = override(tiny.get_config(), [*tiny.LANE_60, "model.top_mode=kinematic"])
     return replace(
         base,
         preset=NAME,

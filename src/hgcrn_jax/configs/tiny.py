@@ -1,10 +1,21 @@
-"""AV2-format data at a size a 2-core CPU trains in minutes: smaller crops and a coarser
-lane spacing, budgets at the 99th percentile of the embedded training split (600
-scenes), a 32-wide model. The default of ``make train`` and of the tests."""
+"""AV2-format data at a size a 2-core CPU trains in minutes: a smaller agent crop and a
+coarser lane spacing, budgets at the 99th percentile of 600 scenes of the embedded
+training split (``preprocess --fit-budgets --fit-limit 600``), a 32-wide model. The default of ``make train``. Lane pieces are kept 150 m around the
+focal agent, so that a 25 m/s car's end in 6 s lies on the map (``experiments/results/
+quality.md``, row lane_reach). The tests train at ``LANE_60``, the crop before, which is
+smaller."""
 
 from hgcrn_jax.config import Config, GraphConfig, ModelConfig, TrainConfig
 
 NAME = "tiny"
+# the lane crop of 60 m and its budgets (the 99th percentile of the 600 training scenes):
+# the tiny preset's before, the standard recipe's and the tests' (each as ``--set``)
+LANE_60 = (
+    "graph.lane_radius=60",
+    "graph.max_lanes=384",
+    "graph.max_e0=384",
+    "graph.max_map_edges=384",
+)
 
 
 def get_config() -> Config:
@@ -12,16 +23,16 @@ def get_config() -> Config:
         NAME,
         graph=GraphConfig(
             agent_radius=50.0,
-            lane_radius=60.0,
+            lane_radius=150.0,
             lane_spacing=6.0,
             k_nearest=4,
             delta_aa=30.0,
             max_agents=48,
-            max_lanes=384,
-            max_e0=384,
+            max_lanes=1216,
+            max_e0=1344,
             max_e1=576,
             max_e3=512,
-            max_map_edges=384,
+            max_map_edges=1344,
         ),
         # lane candidates: experiments/results/lane_candidates.md
         model=ModelConfig(hidden=32, num_gcm_layers=2, lane_candidates=128),
