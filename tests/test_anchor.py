@@ -219,23 +219,16 @@ def test_straight_on_gives_a_going_car_on_the_straight_the_mode_of_its_kinematic
     assert goes_straight(traj).tolist() == [[True, True, False]]
     probs = np.array([[0.6, 0.3, 0.1]])
 
-    def top(how, going, end=(60.0, 0.0), p=probs):
+    def ranked(how, going, end=(60.0, 0.0), p=probs):
         anchor = Anchor(np.array([end]), np.array([False]), np.array([going]))
-        return rank_top_mode(traj, p, how, anchor=anchor).argmax(-1).tolist()
+        return rank_top_mode(traj, p, how, anchor=anchor)
+
+    def top(*args, **kwargs):
+        return ranked(*args, **kwargs).argmax(-1).tolist()
 
     assert top("kinematic", True) == [0]  # the learnt choice, as kinematic ranks it
     assert top("straight_on", True) == [1] and top("straight_on", False) == [0]
     # a top mode that turns stays, even with the anchor nearer the turn's end
     assert top("straight_on", True, end=(20.0, 20.0), p=np.array([[0.1, 0.3, 0.6]])) == [2]
     # the set of probabilities stays
-    np.testing.assert_allclose(
-        np.sort(
-            rank_top_mode(
-                traj,
-                probs,
-                "straight_on",
-                anchor=Anchor(np.array([[60.0, 0.0]]), np.array([False]), np.array([True])),
-            )
-        ),
-        np.sort(probs),
-    )
+    np.testing.assert_allclose(np.sort(ranked("straight_on", True)), np.sort(probs))

@@ -1,9 +1,9 @@
 """AV2-format data at a size a 2-core CPU trains in minutes: a smaller agent crop and a
 coarser lane spacing, budgets at the 99th percentile of 600 scenes of the embedded
-training split (``preprocess --fit-budgets --fit-limit 600``), a 32-wide model. The default of ``make train``. Lane pieces are kept 150 m around the
-focal agent, so that a 25 m/s car's end in 6 s lies on the map (``experiments/results/
-quality.md``, row lane_reach). The tests train at ``LANE_60``, the crop before, which is
-smaller."""
+training split (``preprocess --fit-budgets --fit-limit 600``), a 32-wide model. The
+default of ``make train``. Lane pieces are kept 150 m around the focal agent, so that a
+25 m/s car's end in 6 s lies on the map (``experiments/results/quality.md``, row
+lane_reach). The tests train at ``LANE_60``, the crop before, which is smaller."""
 
 from hgcrn_jax.config import Config, GraphConfig, ModelConfig, TrainConfig
 
