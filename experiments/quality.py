@@ -12,8 +12,10 @@ record. A row of ``DATA_ROWS`` is the row it builds on trained on another traini
 the simulator's mix of that name; its val and test are the default's scenes:
 
     make data DATA=data/sim_free SIM_ARGS="--mix free_roads"
-    make preprocess DATA=data/sim_free PROC=data/processed_free
-    python -m experiments.quality --rows free_roads --data data/processed_free/tiny
+    make preprocess DATA=data/sim_free PROC=data/processed_free PRESET=standard
+    python -m experiments.quality --rows free_roads --data data/processed_free/standard
+
+(free_roads builds on kinematic_rank, a row of the 60 m lane crop: see below.)
 
 The rows before lane_reach, and the standard rows, keep the lane crop of 60 m
 (``tiny.LANE_60``): they train on the standard preset's data (the same graph settings),
