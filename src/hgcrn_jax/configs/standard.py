@@ -3,7 +3,8 @@
 kinematic``), a model twice as wide with the paper's three operators, trained three times
 as long (``make standard`` preprocesses its data, trains it, evaluates it and packages it).
 It moves to the tiny preset's crop and ranking when it is trained again so: a run of it
-takes 1.4-2.1 hours on 2 CPU cores at 60 m, an estimated 2-5 hours at 150 m."""
+takes 1.4-2.1 hours on 2 CPU cores at 60 m, about 2 hours at 150 m (4.8 min an epoch
+over a first run's first 7 epochs)."""
 
 from dataclasses import replace
 
