@@ -125,6 +125,12 @@ STEPS: list[tuple[str, str, str] | tuple[str, str, str, str]] = [
         " it goes straight: the straight mode nearest its constant-acceleration endpoint",
     ),
     (
+        "road_path",
+        "train.lambda_road_path=1",
+        "straight_on + an on-road term over the paths of the modes WTA leaves untrained:"
+        " a point each second within a lane's half width of a lane piece",
+    ),
+    (
         "worlds",
         "model.decoder=worlds train.wta=scene model.follow=world",
         "kinematic + one score per world from a scene-level head, joint"

@@ -1137,6 +1137,40 @@ def test_the_road_term_judges_only_untrained_modes_within_the_lane_crop():
     assert float(road_loss(traj, parked, w, k_star, lane_radius=60.0)) == 0.0
 
 
+def test_the_path_road_term_judges_every_second_of_the_untrained_modes():
+    from hgcrn_jax.model.losses import PATH_EVERY, PATH_MARGIN, road_path_loss_and_count
+
+    # one lane piece of 100 m along x (mid (50, 0)); a vehicle moving at 5 m/s
+    batch = {
+        "lane_coord": jnp.array([[50.0, 0.0]]),
+        "lane_feat": jnp.zeros((1, 8)).at[0, 2].set(100.0),
+        "lane_rows": jnp.zeros((1, 1), jnp.int32),
+        "agent_state": jnp.zeros((1, 2, 1, 6)).at[..., 2].set(5.0),
+        "agent_type": jnp.zeros((1, 1), jnp.int8),
+    }
+    F = 3 * PATH_EVERY
+    x = jnp.linspace(1.0, 30.0, F)
+    on = jnp.stack([x, jnp.zeros(F)], -1)  # along the centerline
+    # a mode that leaves the lane by 4 m at the middle point only (its goal on the lane):
+    # the goal term does not see it
+    bulge = on.at[2 * PATH_EVERY - 1, 1].set(4.0)
+    beside = on.at[:, 1].set(1.0)  # within the lane's half width all along
+    traj = jnp.stack([bulge, bulge, beside])[None, None]  # (1, 1, K=3, F, 2)
+    w, k_star = jnp.ones((1, 1)), jnp.zeros((1, 1), jnp.int32)  # mode 0 is k*
+    mean, count = road_path_loss_and_count(traj, batch, w, k_star, lane_radius=60.0)
+    assert float(count) == 2 * 3  # modes 1 and 2, three points each
+    assert float(mean) == pytest.approx((4.0 - PATH_MARGIN) / 6)
+    # a point beyond the lane crop is not judged; a parked vehicle not at all
+    _, near = road_path_loss_and_count(traj, batch, w, k_star, lane_radius=25.0)
+    assert float(near) == 2 * 2
+    parked = {**batch, "agent_state": jnp.zeros((1, 2, 1, 6))}
+    assert float(road_path_loss_and_count(traj, parked, w, k_star, 60.0)[1]) == 0.0
+    # the gradient pulls the bulge back towards the lane
+    grad = jax.grad(lambda t: road_path_loss_and_count(t, batch, w, k_star, 60.0)[0])(traj)
+    assert float(grad[0, 0, 1, 2 * PATH_EVERY - 1, 1]) > 0.0
+    assert float(jnp.abs(grad[0, 0, 0]).sum()) == 0.0  # k* is left to the regression
+
+
 def _braking_history(speed_now, accel, ang, P=10, tau=5):
     """Displacements (P, N, TAU * 3) of agents that brake steadily at ``accel`` to reach
     ``speed_now`` at the last step, heading ``ang`` (N,)."""

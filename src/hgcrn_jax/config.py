@@ -157,6 +157,7 @@ BOUNDS: dict[str, tuple[str, float, float | None]] = {
     "train.lambda_reg": (">=", 0, None),
     "train.lambda_score": (">=", 0, None),
     "train.lambda_road": (">=", 0, None),
+    "train.lambda_road_path": (">=", 0, None),
     "train.lambda_marginal": (">=", 0, None),
     "train.lambda_collision": (">=", 0, None),
     "train.score_margin": (">=", 0, None),
@@ -334,6 +335,10 @@ class TrainConfig:
         lambda_score: weight of the mode-score term.
         lambda_road: weight of the on-road term for the modes winner-takes-all leaves
             untrained (``model.losses.road_loss``); 0 is the paper's loss.
+        lambda_road_path: weight of the on-road term over the paths of the same modes
+            (``model.losses.road_path_loss_and_count``): how far a point of a path, one
+            each second, lies beyond a lane's half width from every lane piece of the
+            crop; 0: none (the goal term alone).
         road_lanes: the lanes the on-road term judges a goal against: reachable (the
             agent's E1 lane nodes at the last snapshot) | all (every lane piece of the
             crop, the off-road metric's own lanes).
@@ -379,6 +384,7 @@ class TrainConfig:
     lambda_reg: float = 1.0
     lambda_score: float = 1.0
     lambda_road: float = 0.5
+    lambda_road_path: float = 0.0
     road_lanes: str = "reachable"
     score_margin: float = 0.2
     loss: str = "hgcrn"

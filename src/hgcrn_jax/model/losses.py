@@ -107,6 +107,10 @@ def loss_fn(
         l_road, judged = road_loss_and_count(traj, batch, w, k_star, lane_radius, cfg.road_lanes)
         total = total + cfg.lambda_road * l_road
         parts = {**parts, "loss": total, "road": l_road, "road_count": judged}
+    if cfg.lambda_road_path:
+        l_path, points = road_path_loss_and_count(traj, batch, w, k_star, lane_radius)
+        total = total + cfg.lambda_road_path * l_path
+        parts = {**parts, "loss": total, "road_path": l_path, "road_path_count": points}
     return total, parts
 
 
@@ -165,10 +169,12 @@ def across_devices(
     def mean(x, w):
         return (x * w).sum() / jnp.maximum(w.sum(), 1.0)
 
-    counts = ("agents", "road_count", "score_count", "collision_count")
+    counts = ("agents", "road_count", "road_path_count", "score_count", "collision_count")
     out = {k: mean(v, n) for k, v in parts.items() if k not in (*counts, "loss")}
     if "road" in parts:
         out["road"] = mean(parts["road"], parts["road_count"])
+    if "road_path" in parts:
+        out["road_path"] = mean(parts["road_path"], parts["road_path_count"])
     if "score_count" in parts:  # joint WTA: the score term is over the scored agents
         out["score"] = mean(parts["score"], parts["score_count"])
     if "collision" in parts:  # over the worlds' actors
@@ -178,6 +184,8 @@ def across_devices(
         total = total + cfg.lambda_score * out["score"]
         if "road" in out:
             total = total + cfg.lambda_road * out["road"]
+        if "road_path" in out:
+            total = total + cfg.lambda_road_path * out["road_path"]
         if "marginal" in out:
             total = total + cfg.lambda_marginal * out["marginal"]
         if "collision" in out:
@@ -189,6 +197,10 @@ def across_devices(
 
 ROAD_MARGIN = 3.0  # metres from the nearest lane (node or piece) before a goal is "off"
 ROAD_MIN_SPEED = 1.0  # m/s: parked and waiting vehicles are left alone
+# metres from the nearest lane centerline piece before a path point is "off": inside the
+# edge of a 3.2-3.5 m lane (the simulator's and the behaviour suite's widths)
+PATH_MARGIN = 1.5
+PATH_EVERY = 10  # steps between the path points the path term judges (1 s at 10 Hz)
 
 
 def road_loss(
@@ -280,4 +292,31 @@ def road_loss_and_count(
     inside = jnp.linalg.norm(goals, axis=-1) < lane_radius - ROAD_MARGIN
     judged = inside & (jax.nn.one_hot(k_star, K) == 0) & sel[..., None]  # (B, A, K)
     jw = judged.astype(traj.dtype)
+    return (off * jw).sum() / jnp.maximum(jw.sum(), 1.0), jw.sum()
+
+
+def road_path_loss_and_count(
+    traj: jax.Array,
+    batch: dict[str, jax.Array],
+    w: jax.Array,
+    k_star: jax.Array,
+    lane_radius: float,
+) -> tuple[jax.Array, jax.Array]:
+    """How far beyond ``PATH_MARGIN`` the path points, one every ``PATH_EVERY`` steps
+    (the goal the last of them), of the modes that winner-takes-all does not train lie
+    from the nearest lane piece of the scene, averaged over the points judged. The goal
+    term (``road_loss_and_count``) sees a mode's end with a margin of metres; this one sees
+    the whole path within a lane's half width, so that no mode crosses a curb on its way.
+    Judged as the goal term judges: moving road users in the loss, every mode but k*,
+    points inside the lane crop. Returns (the mean, the number of points judged)."""
+    B, A, K, F = traj.shape[:4]
+    pts = traj[:, :, :, PATH_EVERY - 1 :: PATH_EVERY]  # (B, A, K, P, 2)
+    P = pts.shape[3]
+    near = scene_lane_distance(pts.reshape(B, A, K * P, 2), batch).reshape(B, A, K, P)
+    has = jnp.isfinite(near[..., 0, 0])  # (B, A): a scene with lanes
+    sel = (w > 0) & moving_road_users(batch) & has
+    off = jax.nn.relu(jnp.where(has[..., None, None], near, 0.0) - PATH_MARGIN)
+    inside = jnp.linalg.norm(pts, axis=-1) < lane_radius - PATH_MARGIN  # (B, A, K, P)
+    mode = (jax.nn.one_hot(k_star, K) == 0) & sel[..., None]  # (B, A, K)
+    jw = (inside & mode[..., None]).astype(traj.dtype)
     return (off * jw).sum() / jnp.maximum(jw.sum(), 1.0), jw.sum()
