@@ -177,7 +177,7 @@ STEPS: list[tuple[str, str, str] | tuple[str, str, str, str]] = [
         "top_mode",
     ),
 ]
-DEFAULT_ROW = "straight_on"  # the default recipe: what `make train` trains
+DEFAULT_ROW = "road_path"  # the default recipe: what `make train` trains
 # rows whose change is a prediction-time choice only (model.top_mode, model.follow): the
 # same gradient steps as the row named, so they score that row's runs (``run_folder``);
 # model.follow also enters training's validation, so they keep that row's best checkpoint
@@ -197,6 +197,7 @@ PAPER = [  # every default the rows below change, set back to the paper's (and 6
     "train.score_loss=max_margin",
     "train.loss_agents=all",
     "train.lambda_road=0",
+    "train.lambda_road_path=0",
     "train.road_lanes=reachable",
     "model.top_mode=probability",
     "model.lane_candidates=0",
@@ -236,8 +237,8 @@ ROWS["standard_lanes"] = (
 # preset becomes once it is trained so and measured against the row above.
 ROWS["standard_reach"] = (
     "standard",
-    [*LANE_REACH.split(), "model.top_mode=straight_on"],
-    "standard at the default's 150 m lane crop, ranked by straight_on",
+    [*LANE_REACH.split(), "model.top_mode=straight_on", "train.lambda_road_path=1"],
+    "standard at the default's 150 m lane crop, ranked by straight_on, with the path term",
 )
 METRICS = METRIC_COLUMNS
 PAIRED = "ranked_by_probability"  # a row's runs scored again with model.top_mode=probability

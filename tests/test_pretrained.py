@@ -38,6 +38,16 @@ def test_the_standard_model_ships_and_loads(shipped):
         pretrained.path("nope")
 
 
+def test_the_standard_preset_is_the_shipped_models_recipe():
+    """``make standard`` trains what was shipped: a default changed without pinning the
+    standard preset to the shipped value fails here."""
+    from hgcrn_jax.config import Config
+    from hgcrn_jax.configs import preset
+
+    shipped_cfg = json.loads((pretrained.path() / "config.json").read_text())
+    assert Config.from_dict(shipped_cfg) == preset("standard")
+
+
 def _long_road() -> LaneMap:
     """Two east-bound lanes side by side, 300 m long, in 100 m segments."""
     lanes = []

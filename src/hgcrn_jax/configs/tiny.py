@@ -3,7 +3,9 @@ coarser lane spacing, budgets at the 99th percentile of 600 scenes of the embedd
 training split (``preprocess --fit-budgets --fit-limit 600``), a 32-wide model. The
 default of ``make train``. Lane pieces are kept 150 m around the focal agent, so that a
 25 m/s car's end in 6 s lies on the map (``experiments/results/quality.md``, row
-lane_reach). The tests train at ``LANE_60``, the crop before, which is smaller."""
+lane_reach). Every mode is kept on the road all along its path, not only at its goal
+(``train.lambda_road_path``, row road_path). The tests train at ``LANE_60``, the crop
+before, which is smaller."""
 
 from hgcrn_jax.config import Config, GraphConfig, ModelConfig, TrainConfig
 
@@ -36,5 +38,13 @@ def get_config() -> Config:
         ),
         # lane candidates: experiments/results/lane_candidates.md
         model=ModelConfig(hidden=32, num_gcm_layers=2, lane_candidates=128),
-        train=TrainConfig(batch_size=32, epochs=8, lr=2e-3, warmup_steps=50, checkpoint_every=100),
+        # the on-road term over the paths: experiments/results/quality.md, row road_path
+        train=TrainConfig(
+            batch_size=32,
+            epochs=8,
+            lr=2e-3,
+            warmup_steps=50,
+            checkpoint_every=100,
+            lambda_road_path=1.0,
+        ),
     )
