@@ -1096,7 +1096,7 @@ def test_static_objects_are_left_out_of_the_loss():
         "agent_type": jnp.array([[0, OBJECT_TYPES.index("static")]], jnp.int8),
     }
     scores = jnp.zeros((B, A, K))
-    no_map = replace(SMALL.train, lambda_road=0.0)  # a batch without a map
+    no_map = replace(SMALL.train, lambda_road=0.0, lambda_road_path=0.0)  # a batch without a map
     dyn, p1 = loss_fn(traj, scores, batch, no_map)
     every, p2 = loss_fn(traj, scores, batch, replace(no_map, loss_agents="all"))
     assert float(p1["agents"]) == 1.0 and float(p2["agents"]) == 2.0
