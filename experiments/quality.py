@@ -131,6 +131,12 @@ STEPS: list[tuple[str, str, str] | tuple[str, str, str, str]] = [
         " a point each second within a lane's half width of a lane piece",
     ),
     (
+        "road_path_half",
+        "train.lambda_road_path=0.5",
+        "straight_on + the path term at half road_path's weight (train.lambda_road_path=0.5)",
+        "straight_on",
+    ),
+    (
         "worlds",
         "model.decoder=worlds train.wta=scene model.follow=world",
         "kinematic + one score per world from a scene-level head, joint"
