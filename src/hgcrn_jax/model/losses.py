@@ -280,18 +280,36 @@ def road_loss_and_count(
     the regression loss (its target may lie off the lanes), and so is a goal beyond the
     lane crop radius, where no lane is known. Returns (the mean, the number of modes
     judged)."""
-    K = traj.shape[2]
     goals = traj[..., -1, :]  # (B, A, K, 2)
     if lanes == "all":
         near = scene_lane_distance(goals, batch)
     else:
         near = reachable_lane_distance(goals, batch)
-    has = jnp.isfinite(near[..., 0])  # (B, A)
+    return _off_road_mean(
+        goals[..., None, :], near[..., None], batch, w, k_star, lane_radius, ROAD_MARGIN
+    )
+
+
+def _off_road_mean(
+    pts: jax.Array,
+    near: jax.Array,
+    batch: dict[str, jax.Array],
+    w: jax.Array,
+    k_star: jax.Array,
+    lane_radius: float,
+    margin: float,
+) -> tuple[jax.Array, jax.Array]:
+    """The on-road terms' shared judging: how far beyond ``margin`` the points ``pts``
+    (B, A, K, P, 2) of every mode but k* of moving road users in the loss lie from their
+    lanes (``near``, (B, A, K, P), inf in a scene without lanes), averaged over the points
+    inside the lane crop. Returns (the mean, the number of points judged)."""
+    K = pts.shape[2]
+    has = jnp.isfinite(near[..., 0, 0])  # (B, A): a scene with lanes
     sel = (w > 0) & moving_road_users(batch) & has
-    off = jax.nn.relu(jnp.where(has[..., None], near, 0.0) - ROAD_MARGIN)
-    inside = jnp.linalg.norm(goals, axis=-1) < lane_radius - ROAD_MARGIN
-    judged = inside & (jax.nn.one_hot(k_star, K) == 0) & sel[..., None]  # (B, A, K)
-    jw = judged.astype(traj.dtype)
+    off = jax.nn.relu(jnp.where(has[..., None, None], near, 0.0) - margin)
+    inside = jnp.linalg.norm(pts, axis=-1) < lane_radius - margin  # (B, A, K, P)
+    mode = (jax.nn.one_hot(k_star, K) == 0) & sel[..., None]  # (B, A, K)
+    jw = (inside & mode[..., None]).astype(pts.dtype)
     return (off * jw).sum() / jnp.maximum(jw.sum(), 1.0), jw.sum()
 
 
@@ -309,14 +327,8 @@ def road_path_loss_and_count(
     the whole path within a lane's half width, so that no mode crosses a curb on its way.
     Judged as the goal term judges: moving road users in the loss, every mode but k*,
     points inside the lane crop. Returns (the mean, the number of points judged)."""
-    B, A, K, F = traj.shape[:4]
+    B, A, K = traj.shape[:3]
     pts = traj[:, :, :, PATH_EVERY - 1 :: PATH_EVERY]  # (B, A, K, P, 2)
     P = pts.shape[3]
     near = scene_lane_distance(pts.reshape(B, A, K * P, 2), batch).reshape(B, A, K, P)
-    has = jnp.isfinite(near[..., 0, 0])  # (B, A): a scene with lanes
-    sel = (w > 0) & moving_road_users(batch) & has
-    off = jax.nn.relu(jnp.where(has[..., None, None], near, 0.0) - PATH_MARGIN)
-    inside = jnp.linalg.norm(pts, axis=-1) < lane_radius - PATH_MARGIN  # (B, A, K, P)
-    mode = (jax.nn.one_hot(k_star, K) == 0) & sel[..., None]  # (B, A, K)
-    jw = (inside & mode[..., None]).astype(traj.dtype)
-    return (off * jw).sum() / jnp.maximum(jw.sum(), 1.0), jw.sum()
+    return _off_road_mean(pts, near, batch, w, k_star, lane_radius, PATH_MARGIN)
