@@ -65,8 +65,9 @@ eval: | $(STAMP)
 	$(BIN)/python -m hgcrn_jax.eval --run-dir $(RUN) --data $(PROC)/$(PRESET) --split $(EVAL_SPLIT) \
 		--plot-dir $(RUN)/figures --submission $(SUBMISSION)
 
-# The standard recipe, the shipped model's (about 2 hours on 2 cores): its data (the 60 m
-# lane crop), a wider and deeper model trained three times as long; its eval, its model folder.
+# The standard recipe, the shipped model's (about 2.3 hours on 2 cores): its data (the tiny
+# preset's graphs), a wider and deeper model trained three times as long; its eval, its model
+# folder.
 STANDARD_RUN ?= runs/standard
 standard: $(PROC)/standard/test/manifest.json | $(STAMP)
 	$(BIN)/python -m hgcrn_jax.train --data $(PROC)/standard --preset standard --run-dir $(STANDARD_RUN) $(TRAIN_ARGS)

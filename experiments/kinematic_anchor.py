@@ -23,11 +23,12 @@ six modes, so every K = 6 metric is unchanged:
 For each model: minFDE@1 of the focal and of every scored agent on val and test, the
 share of them free, and the behaviour suite's checks (``hgcrn_jax.behaviour``).
 
-    python -m experiments.kinematic_anchor --run-dir src/hgcrn_jax/pretrained/standard \\
+    python -m experiments.kinematic_anchor --run-dir runs/quality/standard_kinematic-s0 \\
         runs/quality/kinematic-s0 runs/quality/kinematic-s1 runs/quality/kinematic-s2 \\
-        --data data/processed/standard
+        --data data/processed_60/tiny
 
-(``--data``: preprocessed with the models' graph settings; the 60 m lane crop of these.)
+(``--data``: preprocessed with the models' graph settings; the 60 m lane crop of these,
+``experiments/quality.py`` says how.)
 
 Writes ``experiments/results/kinematic_anchor.md`` and ``.json``.
 """

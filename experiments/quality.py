@@ -12,18 +12,21 @@ record. A row of ``DATA_ROWS`` is the row it builds on trained on another traini
 the simulator's mix of that name; its val and test are the default's scenes:
 
     make data DATA=data/sim_free SIM_ARGS="--mix free_roads"
-    make preprocess DATA=data/sim_free PROC=data/processed_free PRESET=standard
-    python -m experiments.quality --rows free_roads --data data/processed_free/standard
+    make preprocess DATA=data/sim_free PROC=data/processed_free PREP_ARGS="..."
+    python -m experiments.quality --rows free_roads --data data/processed_free/tiny
 
-(free_roads builds on kinematic_rank, a row of the 60 m lane crop: see below.)
+(free_roads builds on kinematic_rank, a row of the 60 m lane crop: PREP_ARGS as below.)
 
-The rows before lane_reach, and the standard rows, keep the lane crop of 60 m
-(``tiny.LANE_60``): they train on the standard preset's data (the same graph settings),
+The rows before lane_reach, and standard_kinematic, keep the lane crop of 60 m
+(``tiny.LANE_60``): they train on data preprocessed with that crop,
 
-    make preprocess PRESET=standard
-    python -m experiments.quality --rows kinematic standard --data data/processed/standard
+    make preprocess PROC=data/processed_60 PREP_ARGS="--set graph.lane_radius=60 \\
+        --set graph.max_lanes=384 --set graph.max_e0=384 --set graph.max_map_edges=384"
+    python -m experiments.quality --rows kinematic standard_kinematic \\
+        --data data/processed_60/tiny
 
-lane_reach and the rows on it, the tiny preset's crop of 150 m, on ``make preprocess``'s.
+lane_reach and the rows on it, and the standard row, the tiny preset's crop of 150 m, on
+``make preprocess``'s (the standard preset has the same graph settings).
 """
 
 from __future__ import annotations
@@ -223,28 +226,29 @@ def _rows() -> dict[str, tuple[str, list[str], str]]:
 
 
 ROWS: dict[str, tuple[str, list[str], str]] = _rows()
-# The standard recipe (``make standard``), the shipped model's: kinematic_rank (the default
-# recipe when it was trained), wider, deeper and trained three times as long; a row of the
-# same table so that it is scored the same way.
+# The standard recipe (``make standard``), the shipped model's: the default recipe, wider,
+# deeper and trained three times as long; a row of the same table so that it is scored the
+# same way.
 STANDARD_ROW = "standard"
 ROWS[STANDARD_ROW] = (
     "standard",
     [],
-    "kinematic_rank at d=64, 3 GCM layers, 24 epochs, lr 1e-3 (the shipped model's recipe)",
+    "road_path at d=64, 3 GCM layers, 24 epochs, lr 1e-3 (the shipped model's recipe)",
+)
+# The standard recipe before it took the default's lane crop, ranking and path term: the
+# before of the standard row (the shipped model's recipe until then).
+STANDARD_KINEMATIC = [*LANE_60, "model.top_mode=kinematic", "train.lambda_road_path=0"]
+ROWS["standard_kinematic"] = (
+    "standard",
+    STANDARD_KINEMATIC,
+    "standard before: kinematic_rank's 60 m lane crop and ranking, no path term",
 )
 # The standard recipe as it was shipped before the kinematic decoder and model.follow: the
-# before of the standard row (its runs are measured before and not kept).
+# before of standard_kinematic (its runs are measured before and not kept).
 ROWS["standard_lanes"] = (
     "standard",
-    ["model.decoder=lanes", "model.follow=none"],
-    "standard before: lane_candidates' decoder, no mode held behind its leader",
-)
-# The standard recipe at the default recipe's lane crop and ranking: what the standard
-# preset becomes once it is trained so and measured against the row above.
-ROWS["standard_reach"] = (
-    "standard",
-    [*LANE_REACH.split(), "model.top_mode=straight_on", "train.lambda_road_path=1"],
-    "standard at the default's 150 m lane crop, ranked by straight_on, with the path term",
+    [*STANDARD_KINEMATIC, "model.decoder=lanes", "model.follow=none"],
+    "standard_kinematic before: lane_candidates' decoder, no mode held behind its leader",
 )
 METRICS = METRIC_COLUMNS
 PAIRED = "ranked_by_probability"  # a row's runs scored again with model.top_mode=probability
@@ -492,7 +496,7 @@ def main(argv: list[str] | None = None) -> int:
         "lane_candidates, worlds on kinematic, worlds_marginal on worlds, worlds_collision on "
         "worlds_marginal; lane_reach is kinematic_rank with lane pieces kept 150 m around "
         "the focal agent, not 60 m (the tiny preset's crop now; every row before it and "
-        "the standard rows keep 60 m; its runs train on the embedded data with maps "
+        "standard_kinematic keep 60 m; its runs train on the embedded data with maps "
         "cropped 160 m around the focal agent's history, not 110 m, on which the 60 m "
         "graphs are the same shards), straight_on ranks lane_reach's runs with "
         "`model.top_mode=straight_on`; free_roads is kinematic_rank trained on the "
@@ -501,7 +505,7 @@ def main(argv: list[str] | None = None) -> int:
         "a generated quarter of free-flowing streets; val and test the same scenes as every "
         "other row's). The default "
         f"recipe (what `make train` trains): {DEFAULT_ROW}; {STANDARD_ROW} is the standard "
-        "recipe (`make standard`: the standard preset, kinematic_rank at d=64, 3 GCM "
+        "recipe (`make standard`: the standard preset, the default recipe at d=64, 3 GCM "
         "layers and 24 epochs, the shipped model's). The @1 columns of "
         + (", ".join(fitted) or "no row")
         + " weigh the top mode's risk by softmax(scores / T_top), T_top fitted on all of "
