@@ -65,13 +65,14 @@ eval: | $(STAMP)
 	$(BIN)/python -m hgcrn_jax.eval --run-dir $(RUN) --data $(PROC)/$(PRESET) --split $(EVAL_SPLIT) \
 		--plot-dir $(RUN)/figures --submission $(SUBMISSION)
 
-# The standard recipe, the shipped model's (about 2.3 hours on 2 cores): its data (the tiny
-# preset's graphs), a wider and deeper model trained three times as long; its eval, its model
-# folder.
+# The standard recipe, the shipped model's (about 2.3 hours on 2 cores): a wider and deeper
+# model trained three times as long on the tiny preset's graphs (the same graph settings, so
+# `make preprocess`'s shards; the shards' graph hash is checked on load); its eval, its
+# model folder.
 STANDARD_RUN ?= runs/standard
-standard: $(PROC)/standard/test/manifest.json | $(STAMP)
-	$(BIN)/python -m hgcrn_jax.train --data $(PROC)/standard --preset standard --run-dir $(STANDARD_RUN) $(TRAIN_ARGS)
-	$(BIN)/python -m hgcrn_jax.eval --run-dir $(STANDARD_RUN) --data $(PROC)/standard --split test \
+standard: $(PROC)/tiny/test/manifest.json | $(STAMP)
+	$(BIN)/python -m hgcrn_jax.train --data $(PROC)/tiny --preset standard --run-dir $(STANDARD_RUN) $(TRAIN_ARGS)
+	$(BIN)/python -m hgcrn_jax.eval --run-dir $(STANDARD_RUN) --data $(PROC)/tiny --split test \
 		--plot-dir $(STANDARD_RUN)/figures --submission $(STANDARD_RUN)/submission_test.parquet
 	$(BIN)/python -m hgcrn_jax.package --run-dir $(STANDARD_RUN) --out $(STANDARD_RUN)/model
 

@@ -62,6 +62,20 @@ def test_the_quality_tables_default_row_is_what_make_train_trains():
     assert float(said.group(4)) == t.lr
 
 
+def test_the_quality_docstrings_60m_command_sets_the_60m_crop():
+    """The 60 m rows' data is rebuilt by the command in quality.py's docstring: its
+    PREP_ARGS are the overrides those rows train with (``tiny.LANE_60``), not a copy that
+    drifts from them."""
+    import experiments.quality as quality
+    from hgcrn_jax.configs.tiny import LANE_60
+
+    args = re.search(r'PROC=data/processed_60 PREP_ARGS="([^"]*)"', quality.__doc__, re.S)
+    assert args, "quality.py's docstring lost its 60 m preprocess command"
+    words = args.group(1).replace("\\", " ").split()
+    assert words[::2] == ["--set"] * len(LANE_60)
+    assert tuple(words[1::2]) == LANE_60
+
+
 def test_the_quick_modeling_sweep_writes_its_table(tiny_processed, tmp_path, monkeypatch):
     """Two of the sweep's variants (the one with both switches, homogeneous and static,
     and the reference; each switch's model is tested in test_model), trained at toy size."""

@@ -11,7 +11,7 @@ from hgcrn_jax.config import Config, GraphConfig, ModelConfig, TrainConfig
 
 NAME = "tiny"
 # the lane crop of 60 m and its budgets (the 99th percentile of the 600 training scenes):
-# the tiny preset's before, the standard recipe's and the tests' (each as ``--set``)
+# the tiny and standard presets' before, and the tests' (each as ``--set``)
 LANE_60 = (
     "graph.lane_radius=60",
     "graph.max_lanes=384",
