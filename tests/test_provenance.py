@@ -12,7 +12,12 @@ import pytest
 
 from hgcrn_jax.errors import CorruptFileError
 from hgcrn_jax.hostenv import ynn_fusions_active
-from hgcrn_jax.provenance import ENVIRONMENT_FILE, read_environment, record_environment
+from hgcrn_jax.provenance import (
+    ENVIRONMENT_FILE,
+    cpu_name,
+    read_environment,
+    record_environment,
+)
 
 
 def test_a_trained_run_records_the_versions_it_was_trained_with(trained_run, tiny_processed):
@@ -51,3 +56,18 @@ def test_each_invocation_adds_an_entry_and_a_broken_record_is_refused(tmp_path):
     (tmp_path / ENVIRONMENT_FILE).write_text('{"jax": "0.4"}')
     with pytest.raises(CorruptFileError, match="not a list"):
         read_environment(tmp_path)
+
+
+def test_the_cpu_is_named_with_its_generation_and_vector_extension():
+    """Two hosts that both call themselves "AMD EPYC" are told apart by family, model and
+    the widest vector extension XLA compiles for; the first processor's block is read."""
+    block = "processor\t: {i}\nmodel name\t: AMD EPYC\ncpu family\t: {fam}\nmodel\t\t: {m}\n"
+    zen3 = block.format(i=0, fam=25, m=1) + "flags\t\t: fpu sse2 avx avx2 fma\n"
+    zen4 = block.format(i=0, fam=25, m=17) + "flags\t\t: fpu avx avx2 avx512f avx512bw\n"
+    assert cpu_name(zen3) == "AMD EPYC (family 25, model 1, AVX2)"
+    assert cpu_name(zen4) == "AMD EPYC (family 25, model 17, AVX-512)"
+    other = "\n" + block.format(i=1, fam=23, m=49) + "flags\t\t: avx\n"
+    assert cpu_name(zen3 + other) == cpu_name(zen3)
+    arm = "processor\t: 0\nBogoMIPS\t: 50.00\nFeatures\t: fp asimd crc32\n"
+    assert cpu_name(arm).endswith("(NEON)")
+    assert cpu_name("model name : Some CPU\n") == "Some CPU"

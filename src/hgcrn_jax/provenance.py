@@ -62,15 +62,39 @@ def git_revision() -> str | None:
     return rev or None
 
 
-def cpu_name() -> str:
-    """The CPU's model name (from /proc/cpuinfo where there is one)."""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
+def cpu_name(cpuinfo: str | None = None) -> str:
+    """The CPU's model name with its family, model and widest vector extension, from
+    ``cpuinfo`` (the text of /proc/cpuinfo; read here when None). A virtual machine's name
+    can be as short as "AMD EPYC" for several generations, and XLA compiles for the host's
+    vector extensions, so two hosts of one name may differ in speed and in rounding: the
+    family and model tell them apart."""
+    if cpuinfo is None:
+        try:
+            cpuinfo = Path("/proc/cpuinfo").read_text()
+        except OSError:
+            cpuinfo = ""
+    fields: dict[str, str] = {}
+    for line in cpuinfo.splitlines():
+        key, sep, value = line.partition(":")
+        if not sep:
+            if fields:  # the first processor's block is enough
+                break
+            continue
+        fields.setdefault(key.strip(), value.strip())
+    name = fields.get("model name") or platform.processor() or "unknown"
+    flags = set((fields.get("flags") or fields.get("Features", "")).split())  # x86, Arm
+    vector = next((v for f, v in VECTOR_EXTENSIONS if f in flags), None)
+    parts = [
+        f"{label} {fields[k]}"
+        for k, label in (("cpu family", "family"), ("model", "model"))
+        if k in fields
+    ]
+    parts += [vector] if vector else []
+    return f"{name} ({', '.join(parts)})" if parts else name
+
+
+# the widest vector extension first: what XLA's CPU code is compiled for
+VECTOR_EXTENSIONS = (("avx512f", "AVX-512"), ("avx2", "AVX2"), ("avx", "AVX"), ("asimd", "NEON"))
 
 
 def environment() -> dict[str, Any]:
