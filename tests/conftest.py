@@ -125,6 +125,7 @@ def trained_run(tiny_processed, tmp_path_factory):
 # tests changes.
 LONGEST_FIRST = (
     "tests/test_multihost.py::test_two_processes_train_like_one_device_and_resume",
+    "tests/test_experiments.py::test_the_ab_benchmarks_time_both_sides_in_turns_and_clean_up",
     "tests/test_experiments.py::test_the_quick_modeling_sweep_writes_its_table",
     "tests/test_end_to_end.py::",
     "tests/test_experiments.py::test_the_quick_ensemble_sweep_reports_its_gain",
