@@ -422,6 +422,54 @@ def _log(message: str) -> None:
     print(message, file=sys.stderr)
 
 
+def _crop_rows(radius: float) -> list[str]:
+    """The rows whose graphs keep the lane crop of ``radius`` metres."""
+    return [
+        n for n, (b, e, _) in ROWS.items() if override(preset(b), e).graph.lane_radius == radius
+    ]
+
+
+def header(fitted: list[str], followed: list[str]) -> list[str]:
+    """The table's legend, a bullet each: what a row is, the metrics, the lane crop, the
+    data, the ranking and the following constraint (the row lists from ``ROWS``)."""
+    scored = ", ".join(f"{r} scores {b}'s" for r, b in SCORED_ON.items())
+    mixes = ", ".join(f"{r} trains on the mix {m}" for r, m in DATA_ROWS.items())
+    return [
+        "Each row adds one change to the row its description starts with (the tiny preset, "
+        "8 epochs, the embedded data), trained once per seed: the mean ± std over its "
+        "seeds. A row whose change is a prediction-time choice scores the runs of the row "
+        f"it builds on ({scored}); a row named `X, ...` scores X's runs another way.",
+        "",
+        f"- **The default recipe** (what `make train` trains): {DEFAULT_ROW}. "
+        f"**{STANDARD_ROW}**: the standard recipe (`make standard`: the standard preset, "
+        "the default recipe at d=64, 3 GCM layers and 24 epochs, the shipped model's).",
+        "- **Agents and metrics.** Focal agents; constant velocity (CV) on the same agents; "
+        "a ratio is the row's value over CV's. `offroad_endpoints`: the share of the K = 6 "
+        f"forecast endpoints farther than {OFFROAD_DISTANCE} m from every lane segment, "
+        "among those inside the lane crop; `backwards_modes`: the share of modes of moving "
+        "agents that end behind the agent's current position (`metrics`).",
+        "- **Lane crop.** 60 m around the focal agent: " + ", ".join(_crop_rows(60.0)) + ". "
+        "150 m (the tiny preset's): " + ", ".join(_crop_rows(150.0)) + "; their runs train "
+        "on embedded maps cropped 160 m around the focal agent's history, not 110 m (the "
+        "60 m graphs are the same shards on both).",
+        f"- **Training data.** {mixes} (`data_prep/sim/catalog.py`: a fifth of the "
+        "training split from a generated quarter of free-flowing streets); val and test "
+        "are every row's scenes.",
+        "- **The top mode.** The rows up to smooth_paths rank modes by probability "
+        "(smooth_paths measured worse, so top_mode builds on road). The @1 columns of "
+        + (", ".join(fitted) or "no row")
+        + " weigh the top mode's risk by softmax(scores / T_top), T_top fitted on all of "
+        "val (`calibration.fit_top_mode_temperature`; their `T_top = T` row: the same runs "
+        "weighing it by the probabilities); the other rows were scored before T_top was "
+        "fitted (T_top = T).",
+        "- **Following.** "
+        + (", ".join(followed) or "No row")
+        + " hold each road user's modes behind the car ahead in its lane (`model.follow`, "
+        "`hgcrn_jax.model.follow`; their `follow=none` row: the same runs without it); the "
+        "other rows were scored before that constraint existed (as `model.follow=none`).",
+    ]
+
+
 def main(argv: list[str] | None = None) -> int:
     quiet_checkpoint_logs()
     ap = parser(
@@ -483,39 +531,9 @@ def main(argv: list[str] | None = None) -> int:
         "# Forecast quality, recipe by recipe",
         "",
         f"`python -m experiments.quality --seeds {' '.join(map(str, measured))}"
-        + (f" --real {args.real}`" if args.real else "`")
-        + ": each row adds one change to the row before it (the tiny preset, 8 epochs, "
-        "the embedded data), trained once per seed. Focal agents; constant velocity (CV) "
-        "on the same agents; a ratio is the row's value over CV's. `offroad_endpoints`: "
-        "the share of the K = 6 forecast endpoints farther than "
-        f"{OFFROAD_DISTANCE} m from every lane segment, among those inside the lane crop; "
-        "`backwards_modes`: the share of modes of moving agents that end behind the "
-        "agent's current position (`metrics`). The rows up to smooth_paths rank modes by "
-        "probability; top_mode builds on road (smooth_paths measured worse); lane_goals "
-        "and road_all each build on top_mode, lane_candidates on lane_goals, kinematic on "
-        "lane_candidates, worlds on kinematic, worlds_marginal on worlds, worlds_collision on "
-        "worlds_marginal; lane_reach is kinematic_rank with lane pieces kept 150 m around "
-        "the focal agent, not 60 m (the tiny preset's crop now; every row before it and "
-        "standard_kinematic keep 60 m; its runs train on the embedded data with maps "
-        "cropped 160 m around the focal agent's history, not 110 m, on which the 60 m "
-        "graphs are the same shards), straight_on ranks lane_reach's runs with "
-        "`model.top_mode=straight_on`; free_roads is kinematic_rank trained on the "
-        "simulator's "
-        "mix `free_roads` (`data_prep/sim/catalog.py`: a fifth of the training split from "
-        "a generated quarter of free-flowing streets; val and test the same scenes as every "
-        "other row's). The default "
-        f"recipe (what `make train` trains): {DEFAULT_ROW}; {STANDARD_ROW} is the standard "
-        "recipe (`make standard`: the standard preset, the default recipe at d=64, 3 GCM "
-        "layers and 24 epochs, the shipped model's). The @1 columns of "
-        + (", ".join(fitted) or "no row")
-        + " weigh the top mode's risk by softmax(scores / T_top), T_top fitted on all of "
-        "val (`calibration.fit_top_mode_temperature`; their `T_top = T` row: the same runs "
-        "weighing it by the probabilities); the other rows were scored before T_top was "
-        "fitted (T_top = T). "
-        + (", ".join(followed) or "No row")
-        + " hold each road user's modes behind the car ahead in its lane (`model.follow`, "
-        "`hgcrn_jax.model.follow`; their `follow=none` row: the same runs without it); the "
-        "other rows were scored before that constraint existed (as `model.follow=none`).",
+        + (f" --real {args.real}`" if args.real else "`"),
+        "",
+        *header(fitted, followed),
         "",
     ]
     everyone = [r for rs in results.values() for r in rs]

@@ -786,6 +786,11 @@ def test_the_quality_table_resumes_keeping_what_it_measured(tmp_path, monkeypatc
     assert "--seeds 0 1 2`" in md and md.count("| anchored | ") == 2  # val and test
     assert md.count("| road, follow=none | ") == 2 and "anchored, follow=none" not in md
     assert "road hold each road user's modes behind the car ahead" in md
+    # the legend's crop lists come from each row's configuration, not a hand-kept list
+    crop = next(line for line in md.splitlines() if line.startswith("- **Lane crop.**"))
+    at_60, at_150 = crop.split("150 m")
+    assert "anchored" in at_60 and "standard_kinematic" in at_60 and "lane_reach" not in at_60
+    assert "lane_reach" in at_150 and "road_path" in at_150 and "anchored" not in at_150
     assert quality.main([*argv, "--seeds", "5", "--table-only"]) == 0  # nothing trained
     assert len(trained) == 6 and out.with_suffix(".md").read_text() == md
 
