@@ -48,7 +48,7 @@ def test_the_suite_has_every_case_of_the_issue():
         20.0,
         25.0,
     ]
-    for kind in ("junction", "braking", "parked", "leader"):
+    for kind in ("junction", "braking", "parked", "leader", "platoon"):
         assert kind in kinds
     # every check carries its tolerance in words beside it
     for c in CASES.values():
@@ -184,6 +184,8 @@ def test_the_parked_car_stands_at_the_curb_and_the_leader_is_slower_ahead():
 
 
 def test_the_ground_truth_passes_every_check_and_cv_fails_only_the_braking_and_leader_cases():
+    """Constant velocity is right for the steady cases (a platoon's leader keeps going, so
+    its follower's CV stays a headway behind it) and wrong for the braking ones."""
     for case in CASES.values():
         truth = bh.ground_truth(case)
         oracle = np.stack([truth] + [truth + [0.0, 0.2 * k] for k in range(1, 6)])
@@ -191,10 +193,42 @@ def test_the_ground_truth_passes_every_check_and_cv_fails_only_the_braking_and_l
     cv = {(o.case, o.check): o.passed for o in bh.run_suite(bh.constant_velocity_forecasts)}
     for (name, check), ok in cv.items():
         kind = CASES[name].kind
-        if kind in ("free_road", "junction", "parked"):
+        if kind in ("free_road", "junction", "parked", "platoon"):
             assert ok, (name, check)
         if kind in ("braking", "leader"):
             assert not ok, (name, check)
+
+
+@pytest.mark.parametrize("v", bh.PLATOON_SPEEDS)
+def test_a_platoon_keeps_going_behind_its_leader_and_braking_for_it_fails(v):
+    """The issue's failure in a hand-made scene: a car at a steady v behind a leader that
+    keeps going at v, two seconds ahead; a top mode that brakes behind the leader fails,
+    on the free road and at the junction, and a mode through the leader fails."""
+    t = np.arange(1, 61) * bh.STEP_S
+    y = -bh.LANE_WIDTH / 2
+    for name in (f"platoon_{v:g}", f"platoon_junction_{v:g}"):
+        case = CASES[name]
+        fol, lead = _road(case, "100001"), _road(case, "100002")
+        assert np.allclose(_speeds(fol), v, atol=0.02) and np.allclose(_speeds(lead), v, atol=0.02)
+        assert lead[49, 0] - fol[49, 0] == pytest.approx(bh.PLATOON_HEADWAY_S * v, abs=0.01)
+        assert np.allclose(lead[:, 1], y, atol=1e-3) and np.allclose(fol[:, 1], y, atol=1e-3)
+        junction = any(s.is_intersection for s in case.lane_map.lane_segments.values())
+        assert junction is name.startswith("platoon_junction")
+        truth = bh.POSE.to_local(bh.ground_truth(case))
+        assert all(_result(case, *_modes(case, truth)).values())
+        # brakes to a stop behind the leader's position now: fails
+        stop = lead[49, 0] - bh.CAR_LENGTH
+        brake = np.stack([stop * np.minimum(t / 4.0, 1.0), np.full(60, y)], -1)
+        res = _result(case, *_modes(case, brake, truth))
+        kept_going = case.checks[0].name  # the distance on the free road, the exit at a junction
+        assert not res[kept_going], (name, res)
+        # the truth on top and the braking mode beside it: passes
+        assert all(_result(case, *_modes(case, brake, truth, truth + [0, 0.3], top=1)).values())
+    # a mode that catches up with the leader (1.5 x its speed) runs through it
+    case = CASES[f"platoon_{v:g}"]
+    truth = bh.POSE.to_local(bh.ground_truth(case))
+    fast = np.stack([1.5 * v * t, np.full(60, y)], -1)
+    assert not _result(case, *_modes(case, truth, fast))["no mode through the leader"]
 
 
 def test_the_free_road_checks_fail_a_braking_top_mode_and_modes_off_the_road():

@@ -33,11 +33,18 @@ The cases (``suite()``) and their checks, each tolerance a constant below:
   ahead of it, so CV is its right answer, and it does not depend on the model under
   test): at every step where a mode is in the leader's lane (within half a lane of its
   centre), the mode's centre stays at least ``CAR_LENGTH`` behind the leader's.
+- ``platoon_<v>`` and ``platoon_junction_<v>``: a car at a steady v m/s (10, 15) behind a
+  leader that keeps going at the same speed, ``PLATOON_HEADWAY_S`` ahead in its lane, on
+  the free road and towards the junction (the leader then half a second from its
+  entry): the cruising traffic the top mode must not brake for. On the free road the top
+  mode's distance within ``DISTANCE_TOL`` of v x 6 s and no mode through the leader; at
+  the junction the top mode past the exit.
 
 ``evaluate`` scores one forecast of a case's subject; ``run_suite`` every case through a
 forecast function such as ``api.Forecaster.forecast_scenario`` or
 ``constant_velocity_forecasts`` (the reference: it passes the steady and parked cases and
-fails the braking and leader cases, which shows the checks can tell them apart).
+fails the braking and leader cases and passes the platoons, which shows the checks can
+tell them apart).
 """
 
 from __future__ import annotations
@@ -93,6 +100,8 @@ JUNCTION_SPEEDS = (10.0, 15.0, 20.0)
 BRAKING = ((12.0, 2.0), (15.0, 2.5), (20.0, 3.0))  # (cruise speed v0, deceleration a)
 BRAKE_FOR_S = 2.0  # seconds of braking before the last observed step
 LEADERS = ((12.0, 8.0, 20.0), (15.0, 5.0, 25.0))  # (follower v, leader v, gap now (m))
+PLATOON_SPEEDS = (10.0, 15.0)  # platoon: follower and leader at the same steady speed
+PLATOON_HEADWAY_S = 2.0  # platoon: the leader this many seconds ahead (the two-second rule)
 PASSING_SPEED = 10.0  # parked: the car that drives past it (the focal agent)
 PARK_OFFSET = LANE_WIDTH / 2 + 0.2 + CAR_WIDTH / 2  # from the lane centre, as the simulator
 
@@ -545,6 +554,16 @@ def junction(v: float) -> Case:
     tracks = [focal, _follower_av(focal), *_sidewalk([-40.0, -20.0, -5.0], _rng(name))]
     scen = _scenario(name, tracks, av=1)
     start = {k: _lane_start(r, 0.0, -LANE_WIDTH / 2) for k, r in routes.items()}
+    params = {
+        "speed": v,
+        "junction_entry_m": entry,
+        "junction_exit_m": exit_at["straight"] - start["straight"],
+    }
+    return Case(name, "junction", scen, lmap, "100001", (_through(routes, exit_at),), params)
+
+
+def _through(routes: dict[str, np.ndarray], exit_at: dict[str, float]) -> Check:
+    """The junction check: the top mode ends on an exit lane past the junction."""
 
     def past_exit(traj, prob):
         end = top_mode(traj, prob)[-1:]
@@ -556,19 +575,13 @@ def junction(v: float) -> Case:
         # off every route by more than half a lane: not on an exit (nan fails the check)
         return best[1] if best[0] <= EXIT_LATERAL else float("nan")
 
-    check = Check(
+    return Check(
         "top mode through the junction",
         "top mode's endpoint past the junction's exit, along the nearest route (m)",
         f">= {EXIT_TOL:g} m, within {EXIT_LATERAL:g} m of an exit lane",
         past_exit,
         lambda x: bool(np.isfinite(x) and x >= EXIT_TOL),
     )
-    params = {
-        "speed": v,
-        "junction_entry_m": entry,
-        "junction_exit_m": exit_at["straight"] - start["straight"],
-    }
-    return Case(name, "junction", scen, lmap, "100001", (check,), params)
 
 
 def braking(v0: float, a: float) -> Case:
@@ -634,10 +647,17 @@ def leader(v_f: float, v_l: float, gap: float) -> Case:
     lead = _driving("100002", gap, y, speed_profile(v_l))
     tracks = [follower, _follower_av(follower), lead, *_sidewalk([-40.0, -15.0, 10.0], _rng(name))]
     scen = _scenario(name, tracks, av=1)
-    hist = POSE.to_local(scen.positions[2, :NUM_OBSERVED])
+    params = {"follower_speed": v_f, "leader_speed": v_l, "gap_m": gap, "truth_decel": a}
+    return Case(name, "leader", scen, lmap, "100001", (_behind(scen, 2, routes["lane"]),), params)
+
+
+def _behind(scen: Scenario, lead: int, route: np.ndarray) -> Check:
+    """The leader check: no mode's centre within ``LEADER_GAP`` of the leader's (track
+    ``lead``) constant-velocity path, at a step where the mode is in its lane."""
+    hist = POSE.to_local(scen.positions[lead, :NUM_OBSERVED])
     vel = (hist[-1] - hist[-2]) / STEP_S
     cv = hist[-1] + vel * (np.arange(1, NUM_STEPS - NUM_OBSERVED + 1) * STEP_S)[:, None]
-    along = _on(routes["lane"])
+    along = _on(route)
     s_lead, _ = along(cv)
 
     def least_gap(traj, prob):
@@ -646,15 +666,34 @@ def leader(v_f: float, v_l: float, gap: float) -> Case:
         g = np.where(in_lane, s_lead - s, np.inf)
         return float(g.min())
 
-    check = Check(
+    return Check(
         "no mode through the leader",
         "least centre gap to the leader's CV path, over modes and steps in its lane (m)",
         f">= {LEADER_GAP:g} m (a car length)",
         least_gap,
         lambda x: x >= LEADER_GAP,
     )
-    params = {"follower_speed": v_f, "leader_speed": v_l, "gap_m": gap, "truth_decel": a}
-    return Case(name, "leader", scen, lmap, "100001", (check,), params)
+
+
+def platoon(v: float, at_junction: bool = False) -> Case:
+    """The follower (focal) and a leader ``PLATOON_HEADWAY_S`` ahead, both at a steady
+    ``v`` in one lane, both keep going: on the free road, or towards the junction of
+    ``junction``'s scene (entry v x 2.5 s ahead of the follower)."""
+    name = f"platoon_junction_{v:g}" if at_junction else f"platoon_{v:g}"
+    y, gap = -LANE_WIDTH / 2, v * PLATOON_HEADWAY_S
+    follower = _driving("100001", 0.0, y, speed_profile(v))
+    lead = _driving("100002", gap, y, speed_profile(v))
+    tracks = [follower, _follower_av(follower), lead, *_sidewalk([-40.0, -20.0, -5.0], _rng(name))]
+    scen = _scenario(name, tracks, av=1)
+    params = {"speed": v, "gap_m": gap}
+    if at_junction:
+        entry = v * 2.5
+        lmap, routes, exit_at = junction_road(entry + JUNCTION_HALF)
+        params["junction_entry_m"] = entry
+        return Case(name, "platoon", scen, lmap, "100001", (_through(routes, exit_at),), params)
+    lmap, routes = straight_road()
+    checks = (_free_road_checks(v, routes["lane"])[0], _behind(scen, 2, routes["lane"]))
+    return Case(name, "platoon", scen, lmap, "100001", checks, params)
 
 
 def suite() -> list[Case]:
@@ -665,6 +704,8 @@ def suite() -> list[Case]:
         *(braking(v0, a) for v0, a in BRAKING),
         parked(),
         *(leader(*x) for x in LEADERS),
+        *(platoon(v) for v in PLATOON_SPEEDS),
+        *(platoon(v, at_junction=True) for v in PLATOON_SPEEDS),
     ]
 
 
