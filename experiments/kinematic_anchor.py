@@ -18,7 +18,9 @@ six modes, so every K = 6 metric is unchanged:
   straight mode nearest end_ca: a junction may slow a car for a turn, but nothing it sees
   asks it to slow on the straight through;
 - ``kinematic, junctions ignored``: ``kinematic, stops allowed`` with only agents ahead
-  counted.
+  counted;
+- ``platoon`` (``model.top_mode=platoon``): ``kinematic, straight on`` with a leader that
+  keeps going at its follower's pace no hindrance (``anchor.keeps_pace``).
 
 For each model: minFDE@1 of the focal and of every scored agent on val and test, the
 share of them free, and the behaviour suite's checks (``hgcrn_jax.behaviour``).
@@ -62,6 +64,7 @@ RANKINGS = (
     "kinematic",
     "kinematic, straight on",
     "kinematic, junctions ignored",
+    "platoon",
 )
 
 
@@ -80,6 +83,8 @@ def ranked_probs(
         return probabilities(traj, scores, t, "straight_on", top_t, anchors["default"])
     if how == "kinematic, stops allowed":
         return probabilities(traj, scores, t, "kinematic", top_t, anchors["junctions"])
+    if how == "platoon":
+        return probabilities(traj, scores, t, "platoon", top_t, anchors["platoon"])
     if how == "kinematic, junctions ignored":
         return probabilities(traj, scores, t, "kinematic", top_t, anchors["agents"])
     risk = endpoint_risk(traj, softmax(scores / (top_t or t)))
@@ -89,10 +94,12 @@ def ranked_probs(
 
 def anchors_of(data: dict[str, np.ndarray], num_future: int) -> dict[str, Anchor]:
     """The kinematic anchors (S, A) of some scenes: the default, free of junctions and
-    agents ahead (the default with no one marked going), and free of agents ahead only."""
+    agents ahead (the default with no one marked going), free of agents ahead only, and
+    with leaders at their followers' pace no hindrance (``platoon``)."""
     default = kinematic_anchor(data, num_future)
     return {
         "default": default,
+        "platoon": kinematic_anchor(data, num_future, pace=True),
         "junctions": default._replace(going=None),
         "agents": Anchor(default.end, unhindered(data, num_future, junctions=False)),
     }

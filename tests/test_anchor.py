@@ -9,7 +9,14 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scenes import model_inputs as scene
 
-from hgcrn_jax.anchor import Anchor, comes_to_rest, goes_straight, kinematic_anchor, unhindered
+from hgcrn_jax.anchor import (
+    Anchor,
+    anchor_for,
+    comes_to_rest,
+    goes_straight,
+    kinematic_anchor,
+    unhindered,
+)
 from hgcrn_jax.prediction import probabilities, rank_top_mode
 
 F = 60
@@ -78,6 +85,36 @@ def test_who_keeps_going_towards_a_junction():
     assert anchor.going[0].tolist() == [True, False, False, False, True, False, False]
     assert anchor.free[0].tolist() == [False, False, False, False, False, True, False]
     assert not (anchor.going & anchor.free).any()
+
+
+def test_a_leader_at_its_followers_pace_is_no_hindrance_under_platoon_only():
+    """model.top_mode=platoon: a leader that keeps going at its follower's pace (no slower
+    than the follower less LEADER_SLACK) asks it to stop no more than an empty lane; a
+    slower leader, a braking one, and every leader under straight_on still do."""
+    data = scene(
+        [
+            (0.0, 0.0, 0.0, 10.0, "vehicle"),  # 0: 20 m behind 1, at its speed
+            (20.0, 0.0, 0.0, 10.0, "vehicle"),  # 1: nothing ahead
+            (0.0, 40.0, 0.0, 12.0, "vehicle"),  # 2: behind 3, which is 4 m/s slower
+            (20.0, 40.0, 0.0, 8.0, "vehicle"),  # 3: nothing ahead
+            (0.0, 80.0, 0.0, 10.0, "vehicle"),  # 4: behind 5, which brakes
+            (20.0, 80.0, 0.0, 10.0, "vehicle"),  # 5: braking at 2.5 m/s^2
+            (0.0, 120.0, 0.0, 10.0, "vehicle"),  # 6: behind 7 (1 m/s slower), a junction on
+            (20.0, 120.0, 0.0, 9.0, "vehicle"),  # 7: the junction 30 m ahead
+        ],
+        lanes=[(50.0, 120.0, True)],
+        accel={5: -2.5},
+    )
+    before, after = kinematic_anchor(data, F), kinematic_anchor(data, F, pace=True)
+    assert before.free[0, :8].tolist() == [False, True, False, True, False, True, False, False]
+    assert after.free[0, :8].tolist() == [True, True, False, True, False, True, False, False]
+    assert before.going[0, :8].tolist() == [False, False, False, False, False, False, False, True]
+    assert after.going[0, :8].tolist() == [False, False, False, False, False, False, True, True]
+    np.testing.assert_array_equal(before.end, after.end)  # the endpoints are the same
+    for how, want in (("straight_on", before), ("kinematic", before), ("platoon", after)):
+        got = anchor_for(how, data, F)
+        assert (got.free == want.free).all() and (got.going == want.going).all(), how
+    assert anchor_for("expected_error", data, F) is None
 
 
 @settings(max_examples=25, deadline=None)

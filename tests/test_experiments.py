@@ -880,11 +880,16 @@ def test_the_kinematic_anchor_experiment_ranks_as_the_library_and_free_agents_by
     model = SimpleNamespace(temperature=1.0, top_mode_temperature=2.0)
     end = np.array([[58.0, 0.0]])
 
-    def anchors(junctions: bool, agents: bool, going: bool = False) -> dict[str, Anchor]:
+    def anchors(
+        junctions: bool, agents: bool, going: bool = False, paced: bool | None = None
+    ) -> dict[str, Anchor]:
+        """``paced``: free once a leader at its pace does not count (as ``junctions``)."""
+        paced = junctions if paced is None else paced
         return {
             "default": Anchor(end, np.array([junctions]), np.array([going])),
             "junctions": Anchor(end, np.array([junctions])),
             "agents": Anchor(end, np.array([agents])),
+            "platoon": Anchor(end, np.array([paced]), np.array([going])),
         }
 
     learnt = probabilities(traj, scores, 1.0, "expected_error", 2.0)
@@ -894,6 +899,11 @@ def test_the_kinematic_anchor_experiment_ranks_as_the_library_and_free_agents_by
     np.testing.assert_allclose(top["expected_error"], learnt)
     np.testing.assert_allclose(top["kinematic"], learnt)
     np.testing.assert_allclose(top["kinematic, stops allowed"], learnt)
+    np.testing.assert_allclose(top["platoon"], learnt)
+    # behind a leader at its pace: platoon's anchor frees it, the default's does not
+    paced = anchors(False, False, paced=True)
+    assert ranked_probs(traj, scores, paced, model, "platoon").argmax(-1).tolist() == [3]
+    np.testing.assert_allclose(ranked_probs(traj, scores, paced, model, "kinematic"), learnt)
     assert top["kinematic, junctions ignored"].argmax(-1).tolist() == [3]
     free = ranked_probs(traj, scores, anchors(True, True), model, "kinematic")
     assert free.argmax(-1).tolist() == [3]

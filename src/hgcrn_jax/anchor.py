@@ -20,7 +20,11 @@ among the modes that move. ``model.top_mode=straight_on`` goes one step further:
 going road user's top mode goes straight through (``goes_straight``), it becomes the
 straight mode whose endpoint is nearest the constant-acceleration endpoint. The junction
 may slow a car for a turn, but nothing it sees asks it to slow on the straight, and the
-scene gives no signal states. It looks only at what the model sees: the history now and
+scene gives no signal states. ``model.top_mode=platoon`` is ``straight_on`` with one
+agent ahead no hindrance: a leader that keeps going itself (``GOING_SPEED`` or more, not
+braking) at its follower's pace (along the follower's heading no slower than its speed
+less ``LEADER_SLACK``) asks the follower to stop no more than an empty lane does. It
+looks only at what the model sees: the history now and
 the lane crop (``graph.lane_radius``); nothing beyond the crop counts as ahead. Numpy
 only, so that an artifact ranks as the live model does without the model's code.
 """
@@ -48,7 +52,8 @@ STRAIGHT_LATERAL_M = 4.0  # and its end within this of the line it starts on
 
 
 # the model.top_mode rankings that read an Anchor
-ANCHORED = ("kinematic", "straight_on")
+LEADER_SLACK = 2.0  # m/s: a leader this much slower than its follower still keeps pace
+ANCHORED = ("kinematic", "straight_on", "platoon")
 
 
 class Anchor(NamedTuple):
@@ -154,12 +159,14 @@ def what_is_ahead(
     seen: np.ndarray,
     junctions: bool = True,
     chunk: int = 64,
+    pace: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """(S, A) bool each: whether an intersection lane piece (x in [``BEHIND_M``, reach],
     |y| <= ``JUNCTION_LATERAL_M``; none without ``junctions``) and whether another agent
     of ``seen`` (0 < x <= reach, |y| <= ``LANE_HALF_M``) lie ahead of each agent, in the
     frame of its position ``pos`` and unit heading ``head`` (S, A, 2), ``reach`` (S, A)
-    metres."""
+    metres. With ``pace`` = (velocities (S, A, 2), keeps going (S, A) bool), an agent
+    ahead that keeps going at the agent's pace (``keeps_pace``) does not count."""
     side = np.stack([-head[..., 1], head[..., 0]], -1)
     inter = np.asarray(data["lane_mask"]) & (data["lane_feat"][..., INTERSECTION_FEATURE] > 0.5)
     inter &= junctions
@@ -178,8 +185,19 @@ def what_is_ahead(
         x = np.einsum("cijd,cid->cij", rel, head[sl])
         y = np.einsum("cijd,cid->cij", rel, side[sl])
         other = seen[sl, None] & ~np.eye(A, dtype=bool)[None]
+        if pace is not None:
+            other &= ~keeps_pace(pace[0][sl], head[sl], pace[1][sl])
         ahead[sl] = (other & (x > 0) & (x <= r) & (np.abs(y) <= LANE_HALF_M)).any(-1)
     return junction, ahead
+
+
+def keeps_pace(vel: np.ndarray, head: np.ndarray, going: np.ndarray) -> np.ndarray:
+    """(c, A, A) bool [., i, j]: agent j keeps going (``going`` (c, A)) and, along agent
+    i's unit heading ``head`` (c, A, 2), moves at ``GOING_SPEED`` or more and no slower
+    than i's own speed less ``LEADER_SLACK`` (velocities ``vel`` (c, A, 2))."""
+    along = np.einsum("cjd,cid->cij", vel, head)  # j's speed along i's heading
+    own = np.einsum("cid,cid->ci", vel, head)[..., None]
+    return going[:, None, :] & (along >= np.maximum(GOING_SPEED, own - LEADER_SLACK))
 
 
 def hindrances(
@@ -198,13 +216,17 @@ def _hindrances(
     num_future: int,
     junctions: bool = True,
     chunk: int = 64,
+    going: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``hindrances`` with the agents' frames now (``frames_now``) given."""
+    """``hindrances`` with the agents' frames now (``frames_now``) given; with ``going``
+    (S, A: the agents that keep going), a leader of them at its follower's pace is no
+    hindrance (``keeps_pace``)."""
     pos, vel, head, _, headed = frame
     reach = np.maximum(np.linalg.norm(vel, axis=-1) * num_future * STEP_S, REACH_MIN_M)
     seen = np.asarray(data["agent_mask"]) & np.asarray(data["agent_valid"][:, -1])
     road = np.isin(data["agent_type"], ROAD_USERS)
-    junction, ahead = what_is_ahead(data, pos, head, reach, seen, junctions, chunk)
+    pace = None if going is None else (vel, going & seen & road)
+    junction, ahead = what_is_ahead(data, pos, head, reach, seen, junctions, chunk, pace)
     return seen & road & headed, junction, ahead
 
 
@@ -217,17 +239,18 @@ def unhindered(
     return road & ~junction & ~ahead
 
 
-def kinematic_anchor(data: dict[str, np.ndarray], num_future: int) -> Anchor:
-    """The anchor (S, A) of the model inputs of S scenes."""
+def kinematic_anchor(data: dict[str, np.ndarray], num_future: int, pace: bool = False) -> Anchor:
+    """The anchor (S, A) of the model inputs of S scenes; with ``pace``, a leader that
+    keeps going at its follower's pace is no hindrance (``model.top_mode=platoon``)."""
     frame = frames_now(data)  # each agent's frame and acceleration, once for all three
     _, vel, head, _, _ = frame
     accel = accel_now(data, head)
-    road, junction, ahead = _hindrances(data, frame, num_future)
     moving = (np.sum(vel * head, -1) >= GOING_SPEED) & (accel >= GOING_ACCEL)
+    road, junction, ahead = _hindrances(data, frame, num_future, going=moving if pace else None)
     going = road & junction & ~ahead & moving
     return Anchor(_ends(frame, accel, num_future), road & ~junction & ~ahead, going)
 
 
 def anchor_for(how: str, data: dict[str, np.ndarray], num_future: int) -> Anchor | None:
     """The anchor ``model.top_mode=how`` needs of these scenes, None where it needs none."""
-    return kinematic_anchor(data, num_future) if how in ANCHORED else None
+    return kinematic_anchor(data, num_future, how == "platoon") if how in ANCHORED else None

@@ -134,7 +134,9 @@ def rank_top_mode(
     and for those it marks ``going``, the modes that come to rest are passed over where
     another is left (``anchor.comes_to_rest``). ``straight_on`` is ``kinematic``, and
     where a going agent's top mode goes straight (``anchor.goes_straight``), the straight
-    mode nearest its constant-acceleration endpoint. The two modes swap probabilities, so
+    mode nearest its constant-acceleration endpoint; ``platoon`` is ``straight_on`` on an
+    anchor that counts no leader keeping its follower's pace (``anchor.keeps_pace``). The
+    two modes swap probabilities, so
     the set of K probabilities, and every K = 6 metric except through the Brier term of
     the best mode, is unchanged."""
     if how == "probability":
