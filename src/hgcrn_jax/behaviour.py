@@ -80,6 +80,7 @@ CAR_WIDTH = 1.8
 SCORED_RADIUS = 30.0  # metres from the AV: AV2's scored tracks (and the simulator's)
 ROAD = (-200.0, 250.0)  # the road's extent along x, road frame (covers 25 m/s both ways)
 JUNCTION_HALF = 10.0  # metres: the junction box is 20 m x 20 m
+JUNCTION_IN_S = 2.5  # junction: the car reaches the junction's entry in this many seconds
 # road frame -> city frame (an arbitrary place and heading, so that frames are exercised)
 POSE = Frame(np.array([2461.3, -1187.6]), 0.52)
 NAMESPACE = uuid.UUID("1d7c4a02-59e3-4b8e-9b31-3f6a2c8d0e47")
@@ -547,7 +548,7 @@ def free_road(v: float) -> Case:
 
 def junction(v: float) -> Case:
     name = f"junction_{v:g}"
-    entry = v * 2.5  # metres ahead of the car: it reaches the junction in 2.5 s
+    entry = v * JUNCTION_IN_S  # metres ahead of the car
     centre = entry + JUNCTION_HALF
     lmap, routes, exit_at = junction_road(centre)
     focal = _driving("100001", 0.0, -LANE_WIDTH / 2, speed_profile(v))
@@ -678,7 +679,7 @@ def _behind(scen: Scenario, lead: int, route: np.ndarray) -> Check:
 def platoon(v: float, at_junction: bool = False) -> Case:
     """The follower (focal) and a leader ``PLATOON_HEADWAY_S`` ahead, both at a steady
     ``v`` in one lane, both keep going: on the free road, or towards the junction of
-    ``junction``'s scene (entry v x 2.5 s ahead of the follower)."""
+    ``junction``'s scene (entry v x ``JUNCTION_IN_S`` ahead of the follower)."""
     name = f"platoon_junction_{v:g}" if at_junction else f"platoon_{v:g}"
     y, gap = -LANE_WIDTH / 2, v * PLATOON_HEADWAY_S
     follower = _driving("100001", 0.0, y, speed_profile(v))
@@ -687,7 +688,7 @@ def platoon(v: float, at_junction: bool = False) -> Case:
     scen = _scenario(name, tracks, av=1)
     params = {"speed": v, "gap_m": gap}
     if at_junction:
-        entry = v * 2.5
+        entry = v * JUNCTION_IN_S
         lmap, routes, exit_at = junction_road(entry + JUNCTION_HALF)
         params["junction_entry_m"] = entry
         return Case(name, "platoon", scen, lmap, "100001", (_through(routes, exit_at),), params)
