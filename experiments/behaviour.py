@@ -212,6 +212,7 @@ def main(argv: list[str] | None = None) -> int:
         + (" --without-follow" if args.without_follow else "")
         + (f" --top-mode {args.top_mode}" if args.top_mode else "")
         + (" --learnt-rank" if args.learnt_rank else "")
+        + (" --keep" if args.keep else "")
         + (" --runs " + " ".join(map(str, runs)) if runs else "")
         + "` (`make behaviour`). The scenes and checks are `hgcrn_jax.behaviour` "
         "(its docstring says how each is built): AV2 scenarios at 10 Hz, 50 steps observed "
@@ -233,7 +234,12 @@ def main(argv: list[str] | None = None) -> int:
         "Models: "
         + ", ".join(labels[1:])
         + ("" if runs else " (no default-recipe run found)")
-        + (f"; kept from the table before: {', '.join(kept)}" if kept else ""),
+        + (
+            f"; kept from the table before (ranked and followed as that table said, "
+            f"their folders' configurations then): {', '.join(kept)}"
+            if kept
+            else ""
+        ),
         "",
         *table(rows, labels),
     ]

@@ -63,8 +63,11 @@ def main(argv: list[str] | None = None) -> int:
         "scenes": f"the behaviour suite's {len(arrays)} scenes, each forecast alone",
         f"time of {args.b} over {args.a} (mean, std over rounds)": ratio,
     }
-    harness.write_table(args.name, rows, list(rows[0]), extra, args.out)
-    print(f"{args.b} / {args.a}: {ratio[0]:.3f} ± {ratio[1]:.3f}")
+    note = (
+        f"{args.b} / {args.a}, batch-1 time (mean ± std of the per-round ratios): "
+        f"{ratio[0]:.3f} ± {ratio[1]:.3f}; {extra['scenes']}, model {args.run_dir}"
+    )
+    harness.write_table(args.name, rows, list(rows[0]), extra, args.out, note=note)
     return 0
 
 

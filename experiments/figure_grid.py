@@ -2,7 +2,8 @@
 split, drawn by eval's own ``--plot-dir`` figures and tiled into one image.
 
     python -m experiments.figure_grid --run-dir runs/default \\
-        --data data/processed/tiny/test --out experiments/results/figures_default.png
+        --data data/processed/tiny/test --out experiments/results/figures_default.png \\
+        [--top-mode platoon]
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 
 from experiments.harness import Arg, parser
 from hgcrn_jax.checkpoints import quiet_checkpoint_logs  # noqa: E402
+from hgcrn_jax.config import CHOICES  # noqa: E402
 from hgcrn_jax.scoring import evaluate  # noqa: E402
 from hgcrn_jax.viz import save_figure  # noqa: E402
 
@@ -44,13 +46,25 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument("--count", type=int, default=6, help="scenes (6)")
     ap.add_argument("--cols", type=int, default=3, help="columns (3)")
+    ap.add_argument(
+        "--top-mode",
+        choices=CHOICES["model.top_mode"],
+        default=None,
+        help="the ranking that marks the top mode (the folder's model.top_mode by default)",
+    )
     args = ap.parse_args(argv)
     with tempfile.TemporaryDirectory() as tmp:
         evaluate(
-            args.checkpoint, args.data, plot_dir=Path(tmp), max_plots=args.count, log=lambda _: None
+            args.checkpoint,
+            args.data,
+            plot_dir=Path(tmp),
+            max_plots=args.count,
+            log=lambda _: None,
+            top_mode=args.top_mode,
         )
         images = sorted(Path(tmp).glob("*.png"))
         title = f"{args.checkpoint.name} on {args.data.name}: the first {len(images)} scenes"
+        title += f" (top mode: {args.top_mode})" if args.top_mode else ""
         tile(images, args.out, args.cols, title)
     print(f"wrote {args.out}")
     return 0

@@ -249,10 +249,12 @@ def write_table(
     columns: list[str],
     extra: dict | None = None,
     out: Path = RESULTS,
+    note: str | None = None,
 ) -> str:
-    """A benchmark's table: ``out/name``.md (the machine, then the table) and
-    ``out/name``.json (the machine, ``extra``, the rows); the table is printed."""
+    """A benchmark's table: ``out/name``.md (the machine, then the table, then ``note``)
+    and ``out/name``.json (the machine, ``extra``, the rows); the table is printed."""
     table = markdown(rows, columns)
+    table = f"{table.rstrip()}\n\n{note}\n" if note else table
     info = {"machine": machine(), **(extra or {}), "rows": rows}
     m = info["machine"]
     head = (

@@ -200,7 +200,7 @@ def test_the_figure_grid_tiles_eval_figures(trained_run, av2_sample_dir, tmp_pat
 
     out = tmp_path / "grid.png"
     argv = ["--checkpoint", str(trained_run), "--data", str(av2_sample_dir), "--out", str(out)]
-    assert grid_main([*argv, "--count", "2", "--cols", "2"]) == 0
+    assert grid_main([*argv, "--count", "2", "--cols", "2", "--top-mode", "probability"]) == 0
     img = plt.imread(out)
     assert img.shape[1] == 800 and img.shape[0] >= 400  # two 400-pixel tiles side by side
 
@@ -478,7 +478,8 @@ def test_the_behaviour_table_has_a_row_per_case_check_and_model(tmp_path, capsys
     assert behaviour_main(["--no-shipped", "--runs", "--out", str(out), "--keep"]) == 0
     res = json.loads(out.with_suffix(".json").read_text())
     assert res["models"] == [REFERENCE, "runs/before-s0"] and len(res["rows"]) == 2 * len(checks)
-    assert "kept from the table before: runs/before-s0" in out.with_suffix(".md").read_text()
+    md = out.with_suffix(".md").read_text()
+    assert "configurations then): runs/before-s0" in md and " --keep`" in md
     assert behaviour_main(["--no-shipped", "--runs", "--out", str(out)]) == 0  # not kept
     assert json.loads(out.with_suffix(".json").read_text())["models"] == [REFERENCE]
     # a run folder that is not there: one line, exit 2
@@ -928,6 +929,11 @@ def test_the_ranking_benchmark_times_both_rankings_in_turns(trained_run, tmp_pat
     assert all(r["batch-1 ms (median over rounds)"] > 0 for r in res["rows"])
     mean, std = res["time of kinematic over expected_error (mean, std over rounds)"]
     assert mean > 0 and std >= 0
+    md = (tmp_path / "ranking_cost.md").read_text()
+    assert (
+        f"kinematic / expected_error, batch-1 time (mean ± std of the per-round ratios): {mean:.3f}"
+        in md
+    )
 
 
 def test_the_fast_drift_prior_reads_each_vehicle_in_its_own_frame():
