@@ -13,14 +13,14 @@ six modes, so every K = 6 metric is unchanged:
 - ``kinematic`` (``model.top_mode=kinematic``, the shipped model's): the same, and a road
   user that keeps going towards a junction (``anchor.Anchor.going``) never gets a mode at
   rest first;
-- ``kinematic, straight on`` (``model.top_mode=straight_on``, the default): ``kinematic``,
+- ``kinematic, straight on`` (``model.top_mode=straight_on``): ``kinematic``,
   and where a going road user's top mode goes straight (``anchor.goes_straight``), the
   straight mode nearest end_ca: a junction may slow a car for a turn, but nothing it sees
   asks it to slow on the straight through;
 - ``kinematic, junctions ignored``: ``kinematic, stops allowed`` with only agents ahead
   counted;
-- ``platoon`` (``model.top_mode=platoon``): ``kinematic, straight on`` with a leader that
-  keeps going at its follower's pace no hindrance (``anchor.keeps_pace``).
+- ``platoon`` (``model.top_mode=platoon``, the default): ``kinematic, straight on`` with
+  a leader that keeps going at its follower's pace no hindrance (``anchor.keeps_pace``).
 
 For each model: minFDE@1 of the focal and of every scored agent on val and test, the
 share of them free, and the behaviour suite's checks (``hgcrn_jax.behaviour``).

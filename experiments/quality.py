@@ -6,7 +6,9 @@ test against constant velocity on the same agents, and write one before/after ta
 
 Every (row, seed) is its own run directory under ``--runs``; a finished run (its eval
 JSONs exist) is not trained again and an interrupted one resumes, so the table can be
-built up over several interrupted runs. Rows are named configurations (``ROWS``): each
+built up over several interrupted runs. A (row, seed) of the table's JSON whose run
+directory is gone keeps its record; one whose directory is there (trained again, or
+moved there from ``make train``) is scored on it. Rows are named configurations (``ROWS``): each
 adds one change to the row before it, which is what makes the table a before/after
 record. A row of ``DATA_ROWS`` is the row it builds on trained on another training split,
 the simulator's mix of that name; its val and test are the default's scenes:
@@ -33,11 +35,13 @@ from __future__ import annotations
 
 import json
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
 from experiments.harness import grid, parser, resume, run_cells, write_results
+from hgcrn_jax import pretrained
 from hgcrn_jax.anchor import ANCHORED
 from hgcrn_jax.calibration import TOP_MODE_FITTED_ON, recalibrate
 from hgcrn_jax.checkpoints import quiet_checkpoint_logs
@@ -47,7 +51,13 @@ from hgcrn_jax.configs.tiny import LANE_60
 from hgcrn_jax.fsutil import write_json_atomic
 from hgcrn_jax.metrics import METRIC_COLUMNS, OFFROAD_DISTANCE
 from hgcrn_jax.provenance import read_environment
-from hgcrn_jax.runs import CALIBRATION_FILE, CONFIG_FILE, load_calibration, train_seconds
+from hgcrn_jax.runs import (
+    CALIBRATION_FILE,
+    CONFIG_FILE,
+    load_calibration,
+    read_config,
+    train_seconds,
+)
 from hgcrn_jax.scoring import evaluate
 from hgcrn_jax.training import train
 
@@ -134,6 +144,12 @@ STEPS: list[tuple[str, str, str] | tuple[str, str, str, str]] = [
         " a point each second within a lane's half width of a lane piece",
     ),
     (
+        "platoon",
+        "model.top_mode=platoon",
+        "road_path + a leader that keeps going at its follower's pace no hindrance to the"
+        " follower's straight_on top mode (a car in a platoon is not ranked to brake)",
+    ),
+    (
         "road_path_half",
         "train.lambda_road_path=0.5",
         "straight_on + the path term at half road_path's weight (train.lambda_road_path=0.5)",
@@ -186,7 +202,7 @@ STEPS: list[tuple[str, str, str] | tuple[str, str, str, str]] = [
         "top_mode",
     ),
 ]
-DEFAULT_ROW = "road_path"  # the default recipe: what `make train` trains
+DEFAULT_ROW = "platoon"  # the default recipe: what `make train` trains
 # rows whose change is a prediction-time choice only (model.top_mode, model.follow): the
 # same gradient steps as the row named, so they score that row's runs (``run_folder``);
 # model.follow also enters training's validation, so they keep that row's best checkpoint
@@ -194,6 +210,7 @@ DEFAULT_ROW = "road_path"  # the default recipe: what `make train` trains
 SCORED_ON = {
     "kinematic_rank": "kinematic",
     "straight_on": "lane_reach",
+    "platoon": "road_path",
     "worlds_yield": "worlds_marginal",
 }
 # rows of the row they build on trained on another mix of the simulator (``simulate --mix``,
@@ -233,7 +250,7 @@ STANDARD_ROW = "standard"
 ROWS[STANDARD_ROW] = (
     "standard",
     [],
-    "road_path at d=64, 3 GCM layers, 24 epochs, lr 1e-3 (the shipped model's recipe)",
+    "platoon at d=64, 3 GCM layers, 24 epochs, lr 1e-3 (the shipped model's recipe)",
 )
 # The standard recipe before it took the default's lane crop, ranking and path term: the
 # before of the standard row (the shipped model's recipe until then).
@@ -250,6 +267,10 @@ ROWS["standard_lanes"] = (
     [*STANDARD_KINEMATIC, "model.decoder=lanes", "model.follow=none"],
     "standard_kinematic before: lane_candidates' decoder, no mode held behind its leader",
 )
+# The shipped model is the standard row's seed 0, packaged by `make standard`: where that
+# run folder is not kept, the row's prediction-time changes are scored on the model folder
+# (``shipped_rescored``)
+SHIPPED = (STANDARD_ROW, 0)
 METRICS = METRIC_COLUMNS
 PAIRED = "ranked_by_probability"  # a row's runs scored again with model.top_mode=probability
 # a row's runs scored again with the top mode's risk weighed by the probabilities (T_top = T)
@@ -302,53 +323,92 @@ def run_one(name: str, seed: int, data: Path, runs: Path, log, real: Path | None
         # or ranked another way than the row's model.top_mode (a scored-on row's, or a
         # preset's default changed since its run was trained)
         stale = stale or (res.get("top_mode") or _trained_top_mode(run)) != cfg.model.top_mode
-    quiet = lambda _: None  # noqa: E731
+    res, stale = _score(run, cfg, res, stale, data, real)
+    if stale:
+        write_json_atomic(done, res)
+    return res
+
+
+_SCORED: dict[tuple, dict] = {}  # this process's evaluations (rows scoring the same runs)
+
+
+def _metrics(run: Path, split: Path, **how) -> dict:
+    """``evaluate``'s metrics of ``run`` on ``split`` ranked and followed as ``how`` says;
+    evaluated once per process for each calibration of the run (a row scored on another
+    row's runs repeats that row's paired rankings)."""
+    key = (str(run), str(split), (run / CALIBRATION_FILE).read_text(), *sorted(how.items()))
+    if key not in _SCORED:
+        _SCORED[key] = evaluate(run, split, log=lambda _: None, **how)["metrics"]
+    return _SCORED[key]
+
+
+def _score(
+    run: Path, cfg, res: dict, stale: bool, data: Path, real: Path | None
+) -> tuple[dict, bool]:
+    """Score the model of ``run`` (a run or model folder) as ``cfg`` ranks and follows,
+    where ``stale`` or a score of it is missing: (the scores, whether any changed)."""
     # the row's choices at prediction time, not the run folder's config.json
     how, follow = cfg.model.top_mode, cfg.model.follow
     if stale:
         for split in ("val", "test"):
-            res[split] = evaluate(run, data / split, log=quiet, follow=follow, top_mode=how)[
-                "metrics"
-            ]
+            res[split] = _metrics(run, data / split, follow=follow, top_mode=how)
     if stale and real is None:  # scored as it was before: not this run's any more
         res.pop("real", None)
     if real is not None and (stale or "real" not in res):
-        res["real"] = evaluate(run, real, log=quiet, follow=follow, top_mode=how)["metrics"]
+        res["real"] = _metrics(run, real, follow=follow, top_mode=how)
         stale = True
     where = {"val": data / "val", "test": data / "test", **({"real": real} if real else {})}
     ranked = how != "probability"
     if ranked and (stale or PAIRED not in res):
         # the same network with the paper's ranking: a paired before/after of the top mode
         res[PAIRED] = {
-            k: evaluate(run, v, log=quiet, top_mode="probability", follow=follow)["metrics"]
-            for k, v in where.items()
+            k: _metrics(run, v, top_mode="probability", follow=follow) for k, v in where.items()
         }
         stale = True
     if how in ANCHORED and (stale or LEARNT_RANK not in res):
         # the same network ranked by the learnt scores alone: the anchor's before/after
         res[LEARNT_RANK] = {
-            k: evaluate(run, v, log=quiet, top_mode="expected_error", follow=follow)["metrics"]
-            for k, v in where.items()
+            k: _metrics(run, v, top_mode="expected_error", follow=follow) for k, v in where.items()
         }
         stale = True
     if ranked and (stale or PLAIN_RISK not in res):
         # the same ranking with its risk weighed by the probabilities: T_top's before/after
         res[PLAIN_RISK] = {
-            k: evaluate(run, v, log=quiet, plain_risk=True, follow=follow, top_mode=how)["metrics"]
+            k: _metrics(run, v, plain_risk=True, follow=follow, top_mode=how)
             for k, v in where.items()
         }
         stale = True
     if follow != "none" and (stale or UNFOLLOWED not in res):
         # the same forecasts with no mode held behind its leader: model.follow's before/after
         res[UNFOLLOWED] = {
-            k: evaluate(run, v, log=quiet, follow="none", top_mode=how)["metrics"]
-            for k, v in where.items()
+            k: _metrics(run, v, follow="none", top_mode=how) for k, v in where.items()
         }
         stale = True
     if stale:
         res["follow"], res["top_mode"] = follow, how
         res["top_mode_temperature"] = load_calibration(run)[1]  # None: T_top = T
-        write_json_atomic(done, res)
+    return res, stale
+
+
+def shipped_rescored(old: dict, data: Path, runs: Path, real: Path | None) -> dict | None:
+    """The shipped model's record (``SHIPPED``) scored again on the shipped model folder,
+    where its run folder is not kept and the row now ranks or follows otherwise than the
+    record was scored: a prediction-time change, so the packaged parameters are its run's
+    best checkpoint and nothing is trained. None where that does not apply."""
+    cell = (old["row"], old["seed"])
+    cfg = row_config(*cell)
+    if cell != SHIPPED or run_folder(runs, *cell).exists():
+        return None
+    if (old.get("top_mode"), old.get("follow")) == (cfg.model.top_mode, cfg.model.follow):
+        return None
+    folder = pretrained.path(STANDARD_ROW)
+    prediction_time = {"top_mode": cfg.model.top_mode, "follow": cfg.model.follow}
+    shipped = read_config(folder)
+    same = replace(shipped, model=replace(shipped.model, **prediction_time)) == cfg
+    made = json.loads((folder / "model.json").read_text())["from_run"]
+    if not same or made != f"{cell[0]}-s{cell[1]}":
+        raise ValueError(f"{folder}: not the run of the row {cell[0]}, seed {cell[1]}")
+    res, _ = _score(folder, cfg, dict(old), True, data, real)
     return res
 
 
@@ -501,8 +561,13 @@ def main(argv: list[str] | None = None) -> int:
         name, seed = cell
         done = result_file(args.runs, name, seed)
         old = next((r for r in kept.get(name, []) if r.get("seed") == seed), None)
-        if old is not None and not done.is_file():
-            return old  # measured before (a run directory not kept)
+        kept_folder = run_folder(args.runs, name, seed).is_dir()
+        if old is not None and not done.is_file() and (args.table_only or not kept_folder):
+            if not args.table_only:  # the shipped model's, scored again where due
+                again = shipped_rescored(old, args.data, args.runs, args.real)
+                if again is not None:
+                    return again
+            return old  # measured before (a run directory not kept; one there is scored)
         if args.table_only and done.is_file():
             return json.loads(done.read_text())
         return None  # trained, resumed or re-scored by run_one (not with --table-only)

@@ -304,7 +304,7 @@ def test_the_temperature_fit_report_scores_both_fits(trained_run, tiny_processed
     rows = [r for r in out.read_text().splitlines() if r.startswith(f"| {trained_run} |")]
     assert [r.split(" | ")[1] for r in rows] == [
         "plain softmax (training)",
-        "ranked (straight_on)",  # the tiny preset's model.top_mode
+        "ranked (platoon)",  # the tiny preset's model.top_mode
     ]
     for r in rows:
         temp, *metrics = (float(c) for c in r.strip(" |").split(" | ")[2:])
@@ -794,6 +794,40 @@ def test_the_quality_table_resumes_keeping_what_it_measured(tmp_path, monkeypatc
     assert "lane_reach" in at_150 and "road_path" in at_150 and "anchored" not in at_150
     assert quality.main([*argv, "--seeds", "5", "--table-only"]) == 0  # nothing trained
     assert len(trained) == 6 and out.with_suffix(".md").read_text() == md
+    # a run folder put where a kept record's was (a make-train run moved there) is scored
+    quality.run_folder(tmp_path / "runs", "anchored", 1).mkdir(parents=True)
+    assert quality.main([*argv, "--seeds", "0", "1", "--table-only"]) == 0
+    assert len(trained) == 6  # --table-only tabulates the record
+    assert quality.main([*argv, "--seeds", "0", "1"]) == 0
+    assert trained[6:] == [("anchored", 1)]
+
+
+def test_the_shipped_models_record_is_scored_again_on_its_model_folder(tmp_path, monkeypatch):
+    """The standard row's seed 0 is the shipped model: where its run folder is gone and
+    the row now ranks otherwise than its record, it is scored on the packaged folder (its
+    configuration checked against the row's), and otherwise left as recorded."""
+    from experiments import quality
+    from hgcrn_jax import pretrained
+
+    scored = []
+
+    def fake_score(run, cfg, res, stale, data, real):
+        scored.append((run, cfg.model.top_mode, stale))
+        return {**res, "top_mode": cfg.model.top_mode}, True
+
+    monkeypatch.setattr(quality, "_score", fake_score)
+    row, seed = quality.SHIPPED
+    now = quality.row_config(row, seed).model
+    old = {"row": row, "seed": seed, "top_mode": "probability", "follow": now.follow}
+    runs = tmp_path / "runs"
+    again = quality.shipped_rescored(old, tmp_path / "data", runs, None)
+    assert again == {**old, "top_mode": now.top_mode}
+    assert scored == [(pretrained.path(row), now.top_mode, True)]
+    assert quality.shipped_rescored(again, tmp_path / "data", runs, None) is None  # up to date
+    assert quality.shipped_rescored({**old, "seed": 1}, tmp_path, runs, None) is None
+    quality.run_folder(runs, row, seed).mkdir(parents=True)  # its run is there: run_one's
+    assert quality.shipped_rescored(old, tmp_path / "data", runs, None) is None
+    assert len(scored) == 1
 
 
 def test_the_multi_world_table_checks_the_tracks_targets(tmp_path, monkeypatch):

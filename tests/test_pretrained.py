@@ -87,7 +87,7 @@ def test_eval_without_a_checkpoint_uses_the_shipped_model(
     )
     m, cv = res["metrics"]["model/focal"], res["metrics"]["constant_velocity/focal"]
     assert m["count"] == 1 and m["minFDE@6"] < cv["minFDE@6"]
-    assert res["top_mode"] == "straight_on"
+    assert res["top_mode"] == "platoon"
     # the paper's ranking, the same modes: only the top one can differ
     out = tmp_path / "probability.json"
     assert (

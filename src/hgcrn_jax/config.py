@@ -101,7 +101,7 @@ class GraphConfig:
 # by ``model.registry.check`` when a model is built, since plugins can add to them
 CHOICES: dict[str, tuple[str, ...]] = {
     "model.norm": ("nodes", "all", "none"),
-    "model.top_mode": ("straight_on", "platoon", "kinematic", "expected_error", "probability"),
+    "model.top_mode": ("platoon", "straight_on", "kinematic", "expected_error", "probability"),
     "model.follow": ("kinematic", "world", "yield", "none"),
     "model.dtype": ("float32", "bfloat16"),
     "train.score_loss": ("max_margin", "cross_entropy"),
@@ -261,11 +261,11 @@ class ModelConfig:
         remat: recompute each snapshot's activations in the backward pass (less memory
             for some more compute).
         top_mode: which mode gets the highest probability (the @1 forecast):
-            straight_on (the default): kinematic, and a road user that keeps going
-            towards a junction whose top mode goes straight gets the straight mode
-            nearest its constant-acceleration endpoint; platoon: straight_on, with a
-            leader that keeps going at its follower's pace no hindrance to it;
-            kinematic: expected_error,
+            platoon (the default): straight_on, with a leader that keeps going at
+            its follower's pace no hindrance to it; straight_on: kinematic, and a
+            road user that keeps going towards a junction whose top mode goes
+            straight gets the straight mode nearest its constant-acceleration
+            endpoint; kinematic: expected_error,
             except that a road user with no junction and no other agent ahead within
             its reach gets the mode nearest its own constant-acceleration endpoint, and
             one that keeps going towards a junction (moving, not braking, no one ahead)
@@ -301,7 +301,7 @@ class ModelConfig:
     norm: str = "nodes"
     local_motion: bool = True
     remat: bool = False
-    top_mode: str = "straight_on"
+    top_mode: str = "platoon"
     follow: str = "kinematic"
     dtype: str = "float32"
 

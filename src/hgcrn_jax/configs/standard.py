@@ -1,5 +1,5 @@
 """The standard recipe, the shipped model's: the tiny preset's data, ranking and loss (the
-150 m lane crop, ``model.top_mode=straight_on``, the on-road term along every path) with a
+150 m lane crop, ``model.top_mode=platoon``, the on-road term along every path) with a
 model twice as wide and the paper's three operators, trained three times as long (``make
 standard`` preprocesses its data, trains it, evaluates it and packages it). A run of it
 takes about 2.3 hours on 2 CPU cores (``experiments/results/quality.md``, row standard)."""
