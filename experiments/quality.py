@@ -489,9 +489,10 @@ def _crop_rows(radius: float) -> list[str]:
     ]
 
 
-def header(fitted: list[str], followed: list[str]) -> list[str]:
+def header(fitted: list[str], followed: list[str], recorded: list[str] | None = None) -> list[str]:
     """The table's legend, a bullet each: what a row is, the metrics, the lane crop, the
-    data, the ranking and the following constraint (the row lists from ``ROWS``)."""
+    data, the ranking, the following constraint and the machines (the row lists from
+    ``ROWS`` and the records)."""
     scored = ", ".join(f"{r} scores {b}'s" for r, b in SCORED_ON.items())
     mixes = ", ".join(f"{r} trains on the mix {m}" for r, m in DATA_ROWS.items())
     return [
@@ -527,6 +528,13 @@ def header(fitted: list[str], followed: list[str]) -> list[str]:
         + " hold each road user's modes behind the car ahead in its lane (`model.follow`, "
         "`hgcrn_jax.model.follow`; their `follow=none` row: the same runs without it); the "
         "other rows were scored before that constraint existed (as `model.follow=none`).",
+        "- **Machines.** The records of "
+        + (", ".join(recorded or []) or "no row")
+        + " in this table's JSON hold an `environment` for each invocation that trained or "
+        "scored their runs: the packages, the CPU, the host settings and the data's "
+        "fingerprints (a recipe's training takes another path on another CPU: "
+        "docs/design.md, Host settings and determinism); the other rows were recorded "
+        "before that existed.",
     ]
 
 
@@ -592,13 +600,14 @@ def main(argv: list[str] | None = None) -> int:
     followed = [
         n for n, rs in results.items() if rs and all(r.get("follow", "none") != "none" for r in rs)
     ]
+    recorded = [n for n, rs in results.items() if rs and all(r.get("environment") for r in rs)]
     md = [
         "# Forecast quality, recipe by recipe",
         "",
         f"`python -m experiments.quality --seeds {' '.join(map(str, measured))}"
         + (f" --real {args.real}`" if args.real else "`"),
         "",
-        *header(fitted, followed),
+        *header(fitted, followed, recorded),
         "",
     ]
     everyone = [r for rs in results.values() for r in rs]

@@ -787,6 +787,7 @@ def test_the_quality_table_resumes_keeping_what_it_measured(tmp_path, monkeypatc
     assert "--seeds 0 1 2`" in md and md.count("| anchored | ") == 2  # val and test
     assert md.count("| road, follow=none | ") == 2 and "anchored, follow=none" not in md
     assert "road hold each road user's modes behind the car ahead" in md
+    assert "- **Machines.** The records of no row in" in md  # the fakes record none
     # the legend's crop lists come from each row's configuration, not a hand-kept list
     crop = next(line for line in md.splitlines() if line.startswith("- **Lane crop.**"))
     at_60, at_150 = crop.split("150 m")
