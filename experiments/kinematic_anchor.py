@@ -10,7 +10,7 @@ six modes, so every K = 6 metric is unchanged:
 - ``kinematic, stops allowed``: the learnt ranking, except that a road user with no
   junction and no other agent ahead within its reach (``anchor.unhindered``) gets the
   mode nearest end_ca (the default before ``going``);
-- ``kinematic`` (``model.top_mode=kinematic``, the shipped model's): the same, and a road
+- ``kinematic`` (``model.top_mode=kinematic``): the same, and a road
   user that keeps going towards a junction (``anchor.Anchor.going``) never gets a mode at
   rest first;
 - ``kinematic, straight on`` (``model.top_mode=straight_on``): ``kinematic``,

@@ -33,6 +33,7 @@ lane_reach and the rows on it, and the standard row, the tiny preset's crop of 1
 
 from __future__ import annotations
 
+import copy
 import json
 import sys
 from dataclasses import replace
@@ -303,8 +304,8 @@ def run_one(name: str, seed: int, data: Path, runs: Path, log, real: Path | None
     """Train (or resume) one (row, seed) and evaluate it on val and test (and on the raw
     scenes of ``real``); a finished run is only re-scored where something is missing."""
     cfg = row_config(name, seed)
-    trained = row_config(SCORED_ON.get(name, name), seed)  # what the run folder trains
     run = run_folder(runs, name, seed)
+    trained = _as_trained(row_config(SCORED_ON.get(name, name), seed), run)
     done = result_file(runs, name, seed)
     res = json.loads(done.read_text()) if done.is_file() else None
     if res is None:
@@ -336,10 +337,11 @@ def _metrics(run: Path, split: Path, **how) -> dict:
     """``evaluate``'s metrics of ``run`` on ``split`` ranked and followed as ``how`` says;
     evaluated once per process for each calibration of the run (a row scored on another
     row's runs repeats that row's paired rankings)."""
-    key = (str(run), str(split), (run / CALIBRATION_FILE).read_text(), *sorted(how.items()))
+    cal = run / CALIBRATION_FILE
+    key = (str(run), str(split), cal.read_text() if cal.is_file() else "", *sorted(how.items()))
     if key not in _SCORED:
         _SCORED[key] = evaluate(run, split, log=lambda _: None, **how)["metrics"]
-    return _SCORED[key]
+    return copy.deepcopy(_SCORED[key])  # a record of its own
 
 
 def _score(
@@ -393,13 +395,15 @@ def _score(
 def shipped_rescored(old: dict, data: Path, runs: Path, real: Path | None) -> dict | None:
     """The shipped model's record (``SHIPPED``) scored again on the shipped model folder,
     where its run folder is not kept and the row now ranks or follows otherwise than the
-    record was scored: a prediction-time change, so the packaged parameters are its run's
-    best checkpoint and nothing is trained. None where that does not apply."""
+    record was scored (or ``real`` is asked for and the record has none): a prediction-time
+    change, so the packaged parameters are its run's best checkpoint and nothing is
+    trained. None where that does not apply."""
     cell = (old["row"], old["seed"])
     cfg = row_config(*cell)
     if cell != SHIPPED or run_folder(runs, *cell).exists():
         return None
-    if (old.get("top_mode"), old.get("follow")) == (cfg.model.top_mode, cfg.model.follow):
+    scored = (old.get("top_mode"), old.get("follow")) == (cfg.model.top_mode, cfg.model.follow)
+    if scored and (real is None or "real" in old):
         return None
     folder = pretrained.path(STANDARD_ROW)
     prediction_time = {"top_mode": cfg.model.top_mode, "follow": cfg.model.follow}
@@ -410,6 +414,15 @@ def shipped_rescored(old: dict, data: Path, runs: Path, real: Path | None) -> di
         raise ValueError(f"{folder}: not the run of the row {cell[0]}, seed {cell[1]}")
     res, _ = _score(folder, cfg, dict(old), True, data, real)
     return res
+
+
+def _as_trained(cfg, run: Path):
+    """``cfg`` with the ``model.top_mode`` of ``run``'s config.json where it has one: the
+    ranking is chosen at prediction time and trains nothing, so a run trained under
+    another default (a `make train` run moved there) is the same run."""
+    if not (run / CONFIG_FILE).is_file():
+        return cfg
+    return replace(cfg, model=replace(cfg.model, top_mode=_trained_top_mode(run)))
 
 
 def _trained_top_mode(run: Path) -> str:
@@ -530,8 +543,9 @@ def header(fitted: list[str], followed: list[str], recorded: list[str] | None = 
         "other rows were scored before that constraint existed (as `model.follow=none`).",
         "- **Machines.** The records of "
         + (", ".join(recorded or []) or "no row")
-        + " in this table's JSON hold an `environment` for each invocation that trained or "
-        "scored their runs: the packages, the CPU, the host settings and the data's "
+        + " in this table's JSON hold an `environment` for each invocation of training on "
+        "their runs (a finished run's too, resumed to be scored): the packages, the CPU, "
+        "the host settings and the data's "
         "fingerprints (a recipe's training takes another path on another CPU: "
         "docs/design.md, Host settings and determinism); the other rows were recorded "
         "before that existed.",

@@ -797,10 +797,60 @@ def test_the_quality_table_resumes_keeping_what_it_measured(tmp_path, monkeypatc
     assert len(trained) == 6 and out.with_suffix(".md").read_text() == md
     # a run folder put where a kept record's was (a make-train run moved there) is scored
     quality.run_folder(tmp_path / "runs", "anchored", 1).mkdir(parents=True)
+    before = out.with_suffix(".json").read_text()
     assert quality.main([*argv, "--seeds", "0", "1", "--table-only"]) == 0
-    assert len(trained) == 6  # --table-only tabulates the record
+    assert out.with_suffix(".json").read_text() == before  # --table-only keeps the record
     assert quality.main([*argv, "--seeds", "0", "1"]) == 0
     assert trained[6:] == [("anchored", 1)]
+
+
+def test_the_quality_table_stores_the_shipped_models_record_scored_again(tmp_path, monkeypatch):
+    """Through main: --table-only leaves the shipped model's record as it is; a run scores
+    it again on the model folder (``shipped_rescored``) and stores it in the JSON."""
+    from experiments import quality
+    from hgcrn_jax.metrics import METRIC_COLUMNS
+
+    row, seed = quality.SHIPPED
+    m = {c: 1.0 for c in (*METRIC_COLUMNS, *quality.TRUST)}
+    split = {"model/focal": m, "constant_velocity/focal": {c: 2.0 for c in m}}
+    old = {"row": row, "seed": seed, "val": split, "test": split, "top_mode": "probability"}
+    old["follow"] = quality.row_config(row, seed).model.follow
+    out = tmp_path / "quality"
+    out.with_suffix(".json").write_text(json.dumps({row: [old]}))
+    monkeypatch.setattr(
+        quality, "_score", lambda run, cfg, res, *_: ({**res, "top_mode": cfg.model.top_mode}, 1)
+    )
+    argv = ["--rows", row, "--seeds", str(seed), "--runs", str(tmp_path / "runs")]
+    assert quality.main([*argv, "--out", str(out), "--table-only"]) == 0
+    assert json.loads(out.with_suffix(".json").read_text())[row] == [old]
+    assert quality.main([*argv, "--out", str(out)]) == 0
+    stored = json.loads(out.with_suffix(".json").read_text())[row]
+    assert stored == [{**old, "top_mode": quality.row_config(row, seed).model.top_mode}]
+
+
+def test_a_run_trained_under_another_ranking_is_resumed_as_the_same_run(tmp_path, monkeypatch):
+    """A `make train` run moved to a scored-on row's folder holds the default ranking of
+    its day in config.json; the ranking trains nothing, so the harness resumes it with
+    that ranking (prepare_run refuses a run folder of another configuration)."""
+    from experiments import quality
+
+    seed, runs = 0, tmp_path / "runs"
+    run = quality.run_folder(runs, "platoon", seed)
+    run.mkdir(parents=True)
+    then = quality.row_config("road_path", seed)
+    then = replace(then, model=replace(then.model, top_mode="expected_error"))
+    (run / "config.json").write_text(json.dumps(then.to_dict()))
+    got = []
+
+    def fake_train(cfg, data, folder, log):
+        got.append(cfg)
+        (folder / "log.jsonl").write_text(json.dumps({"seconds": 1.0}) + "\n")
+
+    monkeypatch.setattr(quality, "train", fake_train)
+    monkeypatch.setattr(quality, "_score", lambda run, cfg, res, stale, *_: (res, stale))
+    res = quality.run_one("platoon", seed, tmp_path / "data", runs, print)
+    assert got == [then] and res["row"] == "platoon" and res["train_seconds"] == 1.0
+    assert quality.result_file(runs, "platoon", seed).is_file()
 
 
 def test_the_shipped_models_record_is_scored_again_on_its_model_folder(tmp_path, monkeypatch):
@@ -826,9 +876,18 @@ def test_the_shipped_models_record_is_scored_again_on_its_model_folder(tmp_path,
     assert scored == [(pretrained.path(row), now.top_mode, True)]
     assert quality.shipped_rescored(again, tmp_path / "data", runs, None) is None  # up to date
     assert quality.shipped_rescored({**old, "seed": 1}, tmp_path, runs, None) is None
+    # the real sample asked for, and the record has none: scored again
+    assert quality.shipped_rescored(again, tmp_path / "data", runs, tmp_path / "real")
+    assert len(scored) == 2
+    # a model folder of another configuration is not taken for the row's run
+    shipped = quality.read_config(pretrained.path(row))
+    wider = replace(shipped, model=replace(shipped.model, hidden=shipped.model.hidden * 2))
+    monkeypatch.setattr(quality, "read_config", lambda _: wider)
+    with pytest.raises(ValueError, match="not the run of the row"):
+        quality.shipped_rescored(old, tmp_path / "data", runs, None)
     quality.run_folder(runs, row, seed).mkdir(parents=True)  # its run is there: run_one's
     assert quality.shipped_rescored(old, tmp_path / "data", runs, None) is None
-    assert len(scored) == 1
+    assert len(scored) == 2
 
 
 def test_the_multi_world_table_checks_the_tracks_targets(tmp_path, monkeypatch):

@@ -91,9 +91,12 @@ def parser() -> argparse.ArgumentParser:
         choices=CHOICES["model.top_mode"],
         default=None,
         help="which mode gets the top probability, overriding the run's model.top_mode: "
-        "expected_error (least expected endpoint error), kinematic (expected_error, and "
-        "where nothing ahead asks an agent to stop the mode nearest its own "
-        "constant-acceleration endpoint) or probability (the most probable)",
+        "platoon (the default: straight_on, a leader that keeps its follower's pace no "
+        "hindrance), straight_on (kinematic, and a going agent's straight top mode the "
+        "straight mode of its kinematics), kinematic (expected_error, and where nothing "
+        "ahead asks an agent to stop the mode nearest its own constant-acceleration "
+        "endpoint), expected_error (least expected endpoint error) or probability (the "
+        "most probable); docs/configuration.md",
     )
     ap.add_argument(
         "--follow",
