@@ -406,9 +406,7 @@ def shipped_rescored(old: dict, data: Path, runs: Path, real: Path | None) -> di
     if scored and (real is None or "real" in old):
         return None
     folder = pretrained.path(STANDARD_ROW)
-    prediction_time = {"top_mode": cfg.model.top_mode, "follow": cfg.model.follow}
-    shipped = read_config(folder)
-    same = replace(shipped, model=replace(shipped.model, **prediction_time)) == cfg
+    same = _ranked(read_config(folder), cfg.model.top_mode, cfg.model.follow) == cfg
     made = json.loads((folder / "model.json").read_text())["from_run"]
     if not same or made != f"{cell[0]}-s{cell[1]}":
         raise ValueError(f"{folder}: not the run of the row {cell[0]}, seed {cell[1]}")
@@ -422,7 +420,12 @@ def _as_trained(cfg, run: Path):
     another default (a `make train` run moved there) is the same run."""
     if not (run / CONFIG_FILE).is_file():
         return cfg
-    return replace(cfg, model=replace(cfg.model, top_mode=_trained_top_mode(run)))
+    return _ranked(cfg, _trained_top_mode(run), cfg.model.follow)
+
+
+def _ranked(cfg, top_mode: str, follow: str):
+    """``cfg`` with its prediction-time choices set (``model.top_mode``, ``model.follow``)."""
+    return replace(cfg, model=replace(cfg.model, top_mode=top_mode, follow=follow))
 
 
 def _trained_top_mode(run: Path) -> str:
