@@ -305,7 +305,9 @@ def run_one(name: str, seed: int, data: Path, runs: Path, log, real: Path | None
     scenes of ``real``); a finished run is only re-scored where something is missing."""
     cfg = row_config(name, seed)
     run = run_folder(runs, name, seed)
-    trained = _as_trained(row_config(SCORED_ON.get(name, name), seed), run)
+    # a run trained under another default ranking (a `make train` run moved there) is
+    # resumed as the same run: the ranking is chosen at prediction time (prepare_run)
+    trained = row_config(SCORED_ON.get(name, name), seed)
     done = result_file(runs, name, seed)
     res = json.loads(done.read_text()) if done.is_file() else None
     if res is None:
@@ -412,15 +414,6 @@ def shipped_rescored(old: dict, data: Path, runs: Path, real: Path | None) -> di
         raise ValueError(f"{folder}: not the run of the row {cell[0]}, seed {cell[1]}")
     res, _ = _score(folder, cfg, dict(old), True, data, real)
     return res
-
-
-def _as_trained(cfg, run: Path):
-    """``cfg`` with the ``model.top_mode`` of ``run``'s config.json where it has one: the
-    ranking is chosen at prediction time and trains nothing, so a run trained under
-    another default (a `make train` run moved there) is the same run."""
-    if not (run / CONFIG_FILE).is_file():
-        return cfg
-    return _ranked(cfg, _trained_top_mode(run), cfg.model.follow)
 
 
 def _ranked(cfg, top_mode: str, follow: str):

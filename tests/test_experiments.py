@@ -830,26 +830,30 @@ def test_the_quality_table_stores_the_shipped_models_record_scored_again(tmp_pat
 
 def test_a_run_trained_under_another_ranking_is_resumed_as_the_same_run(tmp_path, monkeypatch):
     """A `make train` run moved to a scored-on row's folder holds the default ranking of
-    its day in config.json; the ranking trains nothing, so the harness resumes it with
-    that ranking (prepare_run refuses a run folder of another configuration)."""
+    its day in config.json; the ranking trains nothing, so the harness resumes it as the
+    scored-on row's run, which training's run check takes for the same run."""
     from experiments import quality
+    from hgcrn_jax.batching import EdgeBudgets
+    from hgcrn_jax.runs import prepare_run, read_config
 
     seed, runs = 0, tmp_path / "runs"
     run = quality.run_folder(runs, "platoon", seed)
-    run.mkdir(parents=True)
-    then = quality.row_config("road_path", seed)
-    then = replace(then, model=replace(then.model, top_mode="expected_error"))
-    (run / "config.json").write_text(json.dumps(then.to_dict()))
+    now = quality.row_config("road_path", seed)
+    then = replace(now, model=replace(now.model, top_mode="expected_error"))
+    budgets = EdgeBudgets(**{k: 8 for k in EdgeBudgets.__dataclass_fields__})
+    prepare_run(run, then, lambda: budgets)
     got = []
 
     def fake_train(cfg, data, folder, log):
         got.append(cfg)
+        assert prepare_run(folder, cfg, lambda: pytest.fail("budgets fitted again")) == budgets
         (folder / "log.jsonl").write_text(json.dumps({"seconds": 1.0}) + "\n")
 
     monkeypatch.setattr(quality, "train", fake_train)
     monkeypatch.setattr(quality, "_score", lambda run, cfg, res, stale, *_: (res, stale))
     res = quality.run_one("platoon", seed, tmp_path / "data", runs, print)
-    assert got == [then] and res["row"] == "platoon" and res["train_seconds"] == 1.0
+    assert got == [now] and res["row"] == "platoon" and res["train_seconds"] == 1.0
+    assert read_config(run) == now
     assert quality.result_file(runs, "platoon", seed).is_file()
 
 

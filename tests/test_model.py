@@ -984,6 +984,34 @@ def test_a_second_training_into_the_same_run_directory_is_refused(tmp_path):
         assert (run / LOCK_FILE).read_text() == f"{os.getpid()}\n"
 
 
+@pytest.mark.parametrize("change", ["model.follow=none", "train.lr=0.0005"])
+def test_a_run_is_resumed_under_another_ranking_and_refused_under_another_recipe(tmp_path, change):
+    """model.top_mode is chosen at prediction time: a run trained under one ranking is
+    resumed under another (its config.json then names it, for the report and eval), and
+    its budgets are not fitted again; any other field is another run (model.follow
+    enters the validation that picks the best checkpoint)."""
+    from hgcrn_jax.batching import EdgeBudgets
+    from hgcrn_jax.errors import SchemaMismatchError
+    from hgcrn_jax.runs import BUDGETS_FILE, prepare_run, read_config
+
+    run, then = tmp_path / "run", override(preset("tiny"), ["model.top_mode=straight_on"])
+    fitted = []
+
+    def fit():
+        fitted.append(1)
+        return EdgeBudgets(**{k: 8 for k in EdgeBudgets.__dataclass_fields__})
+
+    budgets = prepare_run(run, then, fit)
+    now = override(then, ["model.top_mode=platoon"])
+    assert prepare_run(run, now, fit) == budgets and fitted == [1]
+    assert read_config(run) == now
+    written = (run / BUDGETS_FILE).read_text()
+    other = override(now, [change])
+    with pytest.raises(SchemaMismatchError, match="another configuration"):
+        prepare_run(run, other, fit)
+    assert read_config(run) == now and (run / BUDGETS_FILE).read_text() == written
+
+
 def test_the_train_cli_refuses_a_run_directory_another_training_holds(
     tiny_processed, tmp_path, capsys
 ):

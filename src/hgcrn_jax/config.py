@@ -461,6 +461,12 @@ class Config:
         """Hash of the graph settings: preprocessed data is valid for one hash."""
         return graph_settings_hash(self.graph)
 
+    def trains_as(self, other: Config) -> bool:
+        """Whether the two train the same run: equal but for the fields chosen at
+        prediction time alone (``PREDICTION_TIME``), which no gradient step, checkpoint
+        choice or batch budget depends on."""
+        return _training_part(self) == _training_part(other)
+
     @staticmethod
     def from_dict(d: dict[str, Any]) -> Config:
         return Config(
@@ -470,6 +476,21 @@ class Config:
             train=TrainConfig(**d["train"]),
             plugins=tuple(d.get("plugins", ())),
         )
+
+
+# section.field of the fields chosen at prediction time only: a run is resumed under
+# another value of them (``runs.prepare_run``) and evaluated under any (eval --top-mode).
+# model.follow is not one: training's validation, and so the best checkpoint, applies it.
+PREDICTION_TIME = ("model.top_mode",)
+
+
+def _training_part(cfg: Config) -> dict[str, Any]:
+    """``cfg.to_dict()`` without the ``PREDICTION_TIME`` fields."""
+    d = cfg.to_dict()
+    for key in PREDICTION_TIME:
+        section, name = key.split(".")
+        del d[section][name]
+    return d
 
 
 def _coerce(value: str, typ: Any) -> Any:

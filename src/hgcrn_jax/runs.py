@@ -160,17 +160,23 @@ def run_lock(run: Path) -> Iterator[None]:
 
 
 def prepare_run(run: Path, cfg: Config, fit: Callable[[], EdgeBudgets]) -> EdgeBudgets:
-    """Write (or check) the run's config; fix the batch budgets (``fit()``) once per run."""
+    """Write (or check) the run's config; fix the batch budgets (``fit()``) once per run.
+    A run is resumed under another value of a prediction-time field (``model.top_mode``,
+    ``config.PREDICTION_TIME``), which its config.json then records: the calibration
+    report at its end and eval rank by it."""
     ensure_dir(run)
     cfg_path = run / CONFIG_FILE
     if cfg_path.exists():
-        if read_config(run) != cfg:
+        kept = read_config(run)
+        if not kept.trains_as(cfg):
             raise SchemaMismatchError(
                 cfg_path,
                 "the run directory holds another configuration; "
                 "use a new --run-dir or the same settings",
             )
         check_plugins(run, cfg)
+        if kept != cfg:  # a prediction-time choice changed: the run is ranked as asked now
+            write_json_atomic(cfg_path, cfg.to_dict())
         return read_budgets(run)
     budgets = fit()
     write_json_atomic(run / BUDGETS_FILE, budgets.__dict__)
