@@ -78,7 +78,9 @@ def _fmt(x: float) -> str:
     return "off every exit lane" if math.isnan(x) else f"{x:.2f}"
 
 
-def table(rows: list[dict], labels: list[str]) -> list[str]:
+def table(rows: list[dict], labels: list[str], kept: tuple[str, ...] = ()) -> list[str]:
+    """The summary (a row per model; ``kept``: models whose rows come from the table
+    before), the measured quantities and a row per case, check and model."""
     lines = [
         "| case | check | model | measured | tolerance | pass |",
         "|---|---|---|---|---|---|",
@@ -88,14 +90,18 @@ def table(rows: list[dict], labels: list[str]) -> list[str]:
             f"| {r['case']} | {r['check']} | {r['model']} | {_fmt(r['measured'])} | "
             f"{r['tolerance']} | {'pass' if r['passed'] else '**FAIL**'} |"
         )
-    summary = ["| model | checks passed | cases passed | failed cases |", "|---|---|---|---|"]
+    summary = [
+        "| model | checks passed | cases passed | failed cases | measured |",
+        "|---|---|---|---|---|",
+    ]
     for label in labels:
         mine = [r for r in rows if r["model"] == label]
         cases = list(dict.fromkeys(r["case"] for r in mine))
         failed = [c for c in cases if not all(r["passed"] for r in mine if r["case"] == c)]
         summary.append(
             f"| {label} | {sum(r['passed'] for r in mine)} / {len(mine)} | "
-            f"{len(cases) - len(failed)} / {len(cases)} | {', '.join(failed) or '-'} |"
+            f"{len(cases) - len(failed)} / {len(cases)} | {', '.join(failed) or '-'} | "
+            f"{'kept' if label in kept else 'now'} |"
         )
     quantities = ["| check | measured quantity |", "|---|---|"]
     for check, q in dict.fromkeys((r["check"], r["quantity"]) for r in rows):
@@ -231,17 +237,18 @@ def main(argv: list[str] | None = None) -> int:
         "and the parked car and must fail the braking and "
         "leader ones.",
         "",
-        "Models: "
-        + ", ".join(labels[1:])
+        "Measured now: "
+        + ", ".join(label for label in labels if label not in kept)
         + ("" if runs else " (no default-recipe run found)")
         + (
-            f"; kept from the table before (ranked and followed as that table said, "
-            f"their folders' configurations then): {', '.join(kept)}"
+            ". Kept from the table before (`kept` in the summary: "
+            "ranked and followed as that table said, their folders' configurations then, "
+            "the folders may be gone)."
             if kept
-            else ""
+            else "."
         ),
         "",
-        *table(rows, labels),
+        *table(rows, labels, tuple(kept)),
     ]
     text = "\n".join(lines) + "\n"
     clean = [{**r, "measured": None if math.isnan(r["measured"]) else r["measured"]} for r in rows]
