@@ -65,7 +65,7 @@ eval: | $(STAMP)
 	$(BIN)/python -m hgcrn_jax.eval --run-dir $(RUN) --data $(PROC)/$(PRESET) --split $(EVAL_SPLIT) \
 		--plot-dir $(RUN)/figures --submission $(SUBMISSION)
 
-# The standard recipe, the shipped model's (about 2.3 hours on 2 cores): a wider and deeper
+# The standard recipe, the shipped model's (2.3-3.2 hours on 2 cores): a wider and deeper
 # model trained three times as long on the tiny preset's graphs (the same graph settings, so
 # `make preprocess`'s shards; the shards' graph hash is checked on load); its eval, its
 # model folder.

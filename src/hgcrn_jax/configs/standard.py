@@ -2,7 +2,8 @@
 150 m lane crop, ``model.top_mode=platoon``, the on-road term along every path) with a
 model twice as wide and the paper's three operators, trained three times as long (``make
 standard`` preprocesses its data, trains it, evaluates it and packages it). A run of it
-takes about 2.3 hours on 2 CPU cores (``experiments/results/quality.md``, row standard)."""
+takes 2.3-3.2 hours on 2 CPU cores (the standard row's seeds in
+``experiments/results/quality.json``)."""
 
 from dataclasses import replace
 
