@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import shutil
 import tempfile
 from pathlib import Path
 
@@ -15,11 +16,14 @@ from hgcrn_jax.hostenv import use_xla_flags
 
 ROOT = Path(__file__).resolve().parents[1]
 
-# One XLA compilation cache for the whole session, subprocesses included: the tests build
-# the same tiny programs many times (every train() call compiles its step anew).
-_CACHE = os.environ.setdefault(
-    "JAX_COMPILATION_CACHE_DIR", tempfile.mkdtemp(prefix="hgcrn-jax-cache-")
-)
+# One XLA compilation cache for the whole session, subprocesses and xdist workers included
+# (they inherit it): the tests build the same tiny programs many times (every train() call
+# compiles its step anew). The process that made it removes it when the session ends; one
+# named by the caller's JAX_COMPILATION_CACHE_DIR is the caller's and stays.
+_OWN_CACHE = "JAX_COMPILATION_CACHE_DIR" not in os.environ
+if _OWN_CACHE:
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = tempfile.mkdtemp(prefix="hgcrn-jax-cache-")
+_CACHE = os.environ["JAX_COMPILATION_CACHE_DIR"]
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "-1")
 # XLA's CPU backend compiles without LLVM's optimisation passes and emits its fusions
@@ -137,6 +141,11 @@ def _rank(item) -> int:
     nodeid = item.nodeid.replace("\\", "/")
     hits = [i for i, p in enumerate(LONGEST_FIRST) if nodeid.startswith(p)]
     return hits[0] if hits else len(LONGEST_FIRST)
+
+
+def pytest_unconfigure(config):
+    if _OWN_CACHE:
+        shutil.rmtree(_CACHE, ignore_errors=True)
 
 
 def pytest_collection_modifyitems(config, items):
