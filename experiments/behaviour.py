@@ -237,16 +237,10 @@ def main(argv: list[str] | None = None) -> int:
         "and the parked car and must fail the braking and "
         "leader ones.",
         "",
-        "Measured now: "
-        + ", ".join(label for label in labels if label not in kept)
-        + ("" if runs else " (no default-recipe run found)")
-        + (
-            ". Kept from the table before (`kept` in the summary: "
-            "ranked and followed as that table said, their folders' configurations then, "
-            "the folders may be gone)."
-            if kept
-            else "."
-        ),
+        "The summary's `measured` column says which rows were measured by this command "
+        "(`now`) and which were kept from the table before (`kept`: ranked and followed as "
+        "that table said, their folders' configurations then; the folders may be gone)."
+        + ("" if runs else " No default-recipe run was found."),
         "",
         *table(rows, labels, tuple(kept)),
     ]

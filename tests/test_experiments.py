@@ -479,7 +479,7 @@ def test_the_behaviour_table_has_a_row_per_case_check_and_model(tmp_path, capsys
     res = json.loads(out.with_suffix(".json").read_text())
     assert res["models"] == [REFERENCE, "runs/before-s0"] and len(res["rows"]) == 2 * len(checks)
     md = out.with_suffix(".md").read_text()
-    assert "Kept from the table before (`kept`" in md and " --keep`" in md
+    assert "kept from the table before (`kept`" in md and " --keep`" in md
     score = f"{sum(r['passed'] for r in gone)} / {len(gone)}"
     assert f"| runs/before-s0 | {score} |" in md and md.count("| kept |") == 1
     assert f"| {REFERENCE} | {score} |" in md and md.count("| now |") == 1
