@@ -238,8 +238,13 @@ def main(argv: list[str] | None = None) -> int:
         "leader ones.",
         "",
         "The summary's `measured` column says which rows were measured by this command "
-        "(`now`) and which were kept from the table before (`kept`: ranked and followed as "
-        "that table said, their folders' configurations then; the folders may be gone)."
+        "(`now`)"
+        + (
+            " and which were kept from the table before (`kept`: ranked and followed as "
+            "that table said, their folders' configurations then; the folders may be gone)."
+            if kept
+            else "."
+        )
         + ("" if runs else " No default-recipe run was found."),
         "",
         *table(rows, labels, tuple(kept)),

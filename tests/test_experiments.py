@@ -485,6 +485,7 @@ def test_the_behaviour_table_has_a_row_per_case_check_and_model(tmp_path, capsys
     assert f"| {REFERENCE} | {score} |" in md and md.count("| now |") == 1
     assert behaviour_main(["--no-shipped", "--runs", "--out", str(out)]) == 0  # not kept
     assert json.loads(out.with_suffix(".json").read_text())["models"] == [REFERENCE]
+    assert "kept from the table before" not in out.with_suffix(".md").read_text()
     # a run folder that is not there: one line, exit 2
     missing = tmp_path / "nope"
     assert behaviour_main(["--no-shipped", "--runs", str(missing), "--out", str(out)]) == 2
